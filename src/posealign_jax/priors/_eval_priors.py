@@ -44,7 +44,11 @@ class EvalPriorsConfig:
       held_out_white, held_out_random: HELD_OUT datasets (``make_datasets.py``).
       samples_per_species, sample_steps, guidance_scale, seed: the IF samples (DDIM, η = 0, CFG).
       ship: write the bundle (``bundle``) with its MANIFEST; needs all three runs.
+      smoke, smoke_images: a small held-out image set written with the bundle, whose metrics (:func:`smoke_metrics`)
+        the MANIFEST records and the fast test suite reproduces from the shipped weights.
       results: the RESULTS.md whose "## Tiny priors" section is (re)written.
+      stage1_steps, stage1_views, stage2_steps, stage2_views, run_guidance_scale: the run settings recorded as the
+        bundle's ``recommended`` (chosen by measuring the default job's wall time on this CPU; see README).
     """
 
     evaluator_run: str = "experiments/_work/runs/evaluator"
@@ -58,7 +62,14 @@ class EvalPriorsConfig:
     seed: int = 0
     ship: bool = False
     bundle: str = "src/posealign_jax/priors/weights/tiny"
+    smoke: str = "tests/data/tiny_smoke.npz"
+    smoke_images: int = 48
     results: str = "experiments/RESULTS.md"
+    stage1_steps: int = 40
+    stage1_views: int = 4
+    stage2_steps: int = 120
+    stage2_views: int = 4
+    run_guidance_scale: float = 20.0
 
 
 def prompt_for(species: str) -> str:
@@ -203,12 +214,58 @@ def run(config: EvalPriorsConfig, out_dir: str | os.PathLike, *, command: str = 
     return m
 
 
+def make_smoke_set(white: dict[str, np.ndarray], random_bg: dict[str, np.ndarray], n: int, *, seed: int = 0) -> dict[str, np.ndarray]:
+    """``n`` held-out white renders and ``n`` random-background renders (uint8) with species/pose labels, seeded."""
+    rng = np.random.default_rng(seed)
+    iw = np.sort(rng.choice(len(white["images"]), size=min(n, len(white["images"])), replace=False))
+    ir = np.sort(rng.choice(len(random_bg["images"]), size=min(n, len(random_bg["images"])), replace=False))
+    return {"white": white["images"][iw], "white_species": white["species"][iw].astype(np.int64),
+            "white_pose": white["pose"][iw].astype(np.int64), "white_seed": white["seed"][iw].astype(np.int64),
+            "random": random_bg["images"][ir], "random_species": random_bg["species"][ir].astype(np.int64),
+            "random_seed": random_bg["seed"][ir].astype(np.int64), "noise_seed": np.int64(seed)}
+
+
+def smoke_metrics(tiny, smoke: dict[str, np.ndarray]) -> dict[str, float]:
+    """Metrics of loaded tiny priors on a smoke set: evaluator accuracies, CLIP zero-shot top-1, IF ε-MSE at fixed noise."""
+    import jax.numpy as jnp
+
+    from ._evaluator import classify
+    from ._train_clip import zero_shot
+
+    ls, lp = classify(tiny.evaluator, smoke["white"].astype(np.float32) / 255.0)
+    clip = zero_shot(tiny.clip, smoke["random"], smoke["random_species"])
+    x0 = jnp.asarray(smoke["white"], jnp.float32) / 127.5 - 1.0
+    n = x0.shape[0]
+    key = jax.random.PRNGKey(int(smoke["noise_seed"]))
+    k_t, k_e = jax.random.split(key)
+    T = tiny.schedule.alphas_cumprod.shape[0]
+    t = jax.random.randint(k_t, (n,), 0, T)
+    eps = jax.random.normal(k_e, x0.shape)
+    a = tiny.schedule.alphas_cumprod[t][:, None, None, None]
+    ids, mask = tiny.text_encoder.tokenize([prompt_for(world.SPECIES[int(i)]) for i in smoke["white_species"]])
+    states = tiny.text_encoder.encode(ids, mask)
+    out = tiny.unet(jnp.sqrt(a) * x0 + jnp.sqrt(1.0 - a) * eps, t.astype(jnp.float32), states)[..., :3]
+    return {"evaluator_species_accuracy": float(np.mean(ls.argmax(-1) == smoke["white_species"])),
+            "evaluator_pose_accuracy": float(np.mean(lp.argmax(-1) == smoke["white_pose"])),
+            "clip_zero_shot_top1": clip["zero_shot_top1"],
+            "if_eps_mse": float(jnp.mean((out - eps) ** 2)), "n_images": int(n)}
+
+
+def recommended_settings(config: EvalPriorsConfig, *, resolution: int) -> dict[str, Any]:
+    """The bundle's ``recommended`` run settings (read by ``python -m posealign_jax.run`` for ``--model tiny``)."""
+    return {"resolution": resolution, "stage1_steps": config.stage1_steps, "stage1_views": config.stage1_views,
+            "stage2_steps": config.stage2_steps, "stage2_views": config.stage2_views,
+            "guidance_scale": config.run_guidance_scale, "sample_steps": config.sample_steps,
+            "sample_guidance_scale": config.guidance_scale}
+
+
 def ship(config: EvalPriorsConfig, m: dict[str, Any], *, command: str) -> Path:
     """Assemble the bundle from the three runs; its MANIFEST says "trained" only if every threshold is met."""
     from ..guidance import load_schedule  # noqa: F401  (the schedule is copied as its config file)
     from ..models import load_clip, load_t5, load_unet
     from ._bundle import save_bundle
     from ._evaluator import load_evaluator
+    from .data import load_dataset
 
     snap = Path(config.if_run) / "snapshot"
     needed = [Path(config.evaluator_run) / "evaluator", Path(config.clip_run) / "clip", snap]
@@ -228,12 +285,33 @@ def ship(config: EvalPriorsConfig, m: dict[str, Any], *, command: str) -> Path:
     training = {name: {"command": (r.get("command") or {}).get("command"), "config": r.get("config")} for name, r in m["runs"].items()}
     training["eval_priors"] = {"command": command, "config": dataclasses.asdict(config)}
     unet_res = load_unet(snap / "unet")
-    return save_bundle(
+    white, rnd = load_dataset(config.held_out_white), load_dataset(config.held_out_random)
+    smoke = make_smoke_set(white, rnd, config.smoke_images)
+    Path(config.smoke).parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(config.smoke, **smoke)
+    root = save_bundle(
         config.bundle, unet=unet_res, text_encoder=load_t5(snap), clip=load_clip(Path(config.clip_run) / "clip"),
         evaluator=load_evaluator(Path(config.evaluator_run) / "evaluator"),
         scheduler_config=json.loads((snap / "scheduler" / "scheduler_config.json").read_text()), status=status,
         metrics={k: v for k, v in m.items() if k != "runs"}, training=training, data=data,
-        recommended={"resolution": int(unet_res.config.sample_size), "views": 4, "stage2_steps": 800,
-                     "guidance_scale": config.guidance_scale, "sample_steps": config.sample_steps},
+        recommended=recommended_settings(config, resolution=int(unet_res.config.sample_size)),
         notes=notes,
     )
+    # the smoke metrics of the weights as loaded back through the shipped path (priors.load), recorded in the MANIFEST
+    import warnings
+
+    from ._bundle import MANIFEST, load
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        tiny = load(root)
+    manifest = json.loads((root / MANIFEST).read_text())
+    manifest["smoke_metrics"] = {"file": str(config.smoke), "sha256": _sha(config.smoke), **smoke_metrics(tiny, smoke)}
+    write_json(root / MANIFEST, manifest)
+    return root
+
+
+def _sha(path) -> str:
+    import hashlib
+
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
