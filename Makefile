@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: test test-slow bench clean-venv
+.PHONY: test test-slow bench demo clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,6 +15,11 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow"
+
+# The embedded default job (a sitting teddy bear -> "a giraffe", "a horse", "a pig" with the tiny priors) into
+# runs/demo; --overwrite replaces only a folder this tool wrote, so a second `make demo` starts afresh.
+demo: $(STAMP)
+	$(PY) -m posealign_jax.run --out runs/demo --overwrite
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow

@@ -61,3 +61,8 @@ __all__ += [
     "stage2",
     "stage_key",
 ]
+
+# Pictures of a run (see _outputs.py): the render grid, the turntable GIF and the loss curves, drawn with PIL.
+from ._outputs import grid_views, loss_plot, picture_radius, picture_settings, render_grid, turntable_gif
+
+__all__ += ["grid_views", "loss_plot", "picture_radius", "picture_settings", "render_grid", "turntable_gif"]

@@ -1,0 +1,506 @@
+"""``python -m posealign_jax.evaluate``: the paper's metrics of deformed meshes against their source.
+
+Examples::
+
+    python -m posealign_jax.evaluate --source cow.obj --mesh runs/cow/a_giraffe/mesh.obj --prompt "a giraffe"
+    python -m posealign_jax.evaluate --run runs/default --json runs/default/evaluation.json
+
+Metrics of each deformed mesh (paper Tables 1-3, in the source's normalised frame):
+
+* ``clip_score`` — mean over ``CLIP_SCORE_VIEWS`` (180) uniformly spaced azimuths of the cosine between the CLIP
+  image embedding of a render (grey Lambertian on white, at CLIP's input size) and the prompt's text embedding;
+  ``clip_score_source`` is the same for the undeformed source.
+* ``gaussian_curvature_similarity``, ``mean_aspect_ratio``, ``self_intersection_ratio`` (``geometry``), and
+  ``volume_ratio`` = signed volume of the deformed mesh / that of the source.
+* In the tiny world (an evaluator is given): ``species_accuracy`` — fraction of ``evaluator_views`` random views
+  (the pipeline's camera distribution) that the evaluator classifies as the prompt's species; ``pose_kept`` —
+  fraction of those views whose predicted pose equals the source's pose voted over the same views.
+* **LPIPS is not implemented**: it needs AlexNet/VGG weights, and none are shipped or downloadable here.
+
+The library functions (:func:`compute_metrics` and the single metrics) are what ``python -m posealign_jax.run``
+writes into each prompt's ``metrics.json``. Every user error is one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ._types import Float, Int
+
+USAGE_ERROR = 2
+CLIP_SCORE_VIEWS = 180
+#: CLIP-score cameras: fixed elevation, distance and field of view (about the means of the Stage I distribution).
+CLIP_ELEVATION_DEG, CLIP_DISTANCE, CLIP_FOV_DEG = 10.0, 3.0, 60.0
+#: Views per render call of the metrics (one compiled renderer per image size for every mesh and metric).
+RENDER_BATCH = 12
+EVALUATOR_VIEWS = 16
+LPIPS_NOTE = "LPIPS is not implemented: it needs AlexNet/VGG weights, and none are shipped"
+
+
+class UsageError(Exception):
+    """A bad command line or input, reported as one line with exit status 2."""
+
+
+# --- metrics -----------------------------------------------------------------------------------------------------------
+
+
+def signed_volume(V: Float[np.ndarray, "V 3"], F: Int[np.ndarray, "F 3"]) -> float:
+    """Signed volume ``Σ_f v0 · (v1 × v2) / 6`` of a closed, outward-oriented mesh (float64)."""
+    P = np.asarray(V, np.float64)[np.asarray(F, np.int64)]
+    return float(np.einsum("fi,fi->f", P[:, 0], np.cross(P[:, 1], P[:, 2])).sum() / 6.0)
+
+
+def quality_metrics(V0: Float[np.ndarray, "V 3"], V1: Float[np.ndarray, "V 3"], F: Int[np.ndarray, "F 3"]) -> dict[str, Any]:
+    """Geometry metrics of the deformed (V1) against the source (V0), same faces F; None where undefined."""
+    from . import geometry
+
+    def safe(fn, *a):
+        try:
+            return fn(*a)
+        except ValueError:
+            return None
+
+    vol0, vol1 = signed_volume(V0, F), signed_volume(V1, F)
+    return {
+        "gaussian_curvature_similarity": safe(geometry.gaussian_curvature_similarity, V0, V1, F),
+        "mean_aspect_ratio": safe(geometry.mean_aspect_ratio, V1, F),
+        "source_mean_aspect_ratio": safe(geometry.mean_aspect_ratio, V0, F),
+        "self_intersection_ratio": geometry.self_intersection_ratio(V1, F),
+        "source_self_intersection_ratio": geometry.self_intersection_ratio(V0, F),
+        "volume_ratio": vol1 / vol0 if abs(vol0) > 1e-12 else None,
+        "volume": vol1,
+        "source_volume": vol0,
+    }
+
+
+def clip_score_cameras(views: int):
+    """``views`` cameras and headlights at uniformly spaced azimuths (``CLIP_*`` elevation, distance, FOV)."""
+    import jax.numpy as jnp
+
+    from .render import camera_light, look_at_camera
+
+    az = np.radians(360.0 * np.arange(views) / views)
+    el = math.radians(CLIP_ELEVATION_DEG)
+    eye = CLIP_DISTANCE * np.stack([np.cos(el) * np.sin(az), np.full_like(az, math.sin(el)), np.cos(el) * np.cos(az)], -1)
+    cams = look_at_camera(jnp.asarray(eye, jnp.float32), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), CLIP_FOV_DEG)
+    return cams, camera_light(cams)
+
+
+def evaluator_cameras(views: int, *, seed: int = 0):
+    """``views`` cameras and lights of the pipeline's random distribution (``sample_cameras(PRNGKey(seed), views)``),
+    as ``priors._evaluator.render_views`` draws them."""
+    import jax
+
+    from .render import sample_cameras
+
+    return sample_cameras(jax.random.PRNGKey(seed), views)
+
+
+def _concat(*trees):
+    import jax
+    import jax.numpy as jnp
+
+    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a), *trees)
+
+
+def render_views(V: Float[np.ndarray, "V 3"], F: Int[np.ndarray, "F 3"], cameras, lights, *, size: int, settings) -> np.ndarray:
+    """(N, size, size, 3) renders in [0, 1] on white, ``RENDER_BATCH`` views per call (one compilation per size)."""
+    import jax
+    import jax.numpy as jnp
+
+    from .render import render
+
+    n = cameras.batch_shape[0]
+    pad = (-n) % RENDER_BATCH
+    if pad:
+        cameras, lights = (jax.tree_util.tree_map(lambda a: jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)]), t) for t in (cameras, lights))
+    Vj, Fj = jnp.asarray(V, jnp.float32), jnp.asarray(F, jnp.int32)
+    out = []
+    for i in range(0, n + pad, RENDER_BATCH):
+        chunk = lambda a: a[i : i + RENDER_BATCH]  # noqa: E731
+        img = render(Vj, Fj, jax.tree_util.tree_map(chunk, cameras), resolution=size, lights=jax.tree_util.tree_map(chunk, lights),
+                     background="white", settings=settings)
+        out.append(np.asarray(img.rgb))
+    return np.concatenate(out)[:n]
+
+
+def _clip_image_features(clip, images):
+    from .guidance import clip_image_features
+
+    return clip_image_features(clip, images)
+
+
+def clip_image_embeddings(clip, images: Float[np.ndarray, "N H W 3"]) -> np.ndarray:
+    """(N, D) unit CLIP image embeddings of renders in [0, 1] (``RENDER_BATCH`` at a time)."""
+    import jax
+
+    features = jax.jit(_clip_image_features)
+    device_clip = clip.replace(tokenizer=None)
+    n = len(images)
+    padded = np.concatenate([images, np.repeat(images[-1:], (-n) % RENDER_BATCH, axis=0)])
+    return np.concatenate([np.asarray(features(device_clip, padded[i : i + RENDER_BATCH]))
+                           for i in range(0, len(padded), RENDER_BATCH)])[:n]
+
+
+def clip_text_embeddings(clip, prompts: Sequence[str]) -> np.ndarray:
+    """(P, D) unit CLIP text embeddings of the prompts."""
+    from .guidance import clip_text_features
+
+    return np.asarray(clip_text_features(clip, list(prompts)))
+
+
+def evaluator_metrics(evaluator, source_images: Float[np.ndarray, "N r r 3"], images: Float[np.ndarray, "N r r 3"], *,
+                      species: str) -> dict[str, Any]:
+    """The evaluator's species accuracy (``species``) and pose-kept rate over N views of a deformed mesh, against the
+    source's pose voted over the same views (renders in [0, 1] at the evaluator's resolution, same cameras)."""
+    from .priors._evaluator import classify, vote
+
+    c = evaluator.config
+    _, lp0 = classify(evaluator, source_images)
+    ls1, lp1 = classify(evaluator, images)
+    src_pose = int(vote(lp0))
+    return {
+        "species": species,
+        "species_accuracy": float(np.mean(ls1.argmax(-1) == c.species.index(species))),
+        "voted_species": c.species[int(vote(ls1))],
+        "source_pose": c.poses[src_pose],
+        "pose_kept": float(np.mean(lp1.argmax(-1) == src_pose)),
+        "voted_pose": c.poses[int(vote(lp1))],
+        "evaluator_views": len(images),
+    }
+
+
+def compute_metrics(
+    V0: Float[np.ndarray, "V 3"],
+    deformed: Sequence[Float[np.ndarray, "V 3"]],
+    F: Int[np.ndarray, "F 3"],
+    prompts: Sequence[str],
+    *,
+    clip=None,
+    evaluator=None,
+    clip_views: int = CLIP_SCORE_VIEWS,
+    evaluator_views: int = EVALUATOR_VIEWS,
+    seed: int = 0,
+    text_features: Float[np.ndarray, "P D"] | None = None,
+) -> list[dict[str, Any]]:
+    """Every metric of each deformed (V, 3) mesh against the source V0 (normalised frame, faces F), one dict each.
+
+    ``clip`` (a CLIP with its tokenizer) adds ``clip_score``/``clip_score_source`` (``clip_views`` > 0; the prompts'
+    unit ``text_features`` may be given); ``evaluator`` adds the tiny world's metrics for prompts naming one of its
+    species (``evaluator_views`` > 0, cameras from ``seed``). Renders of one size share one buffer plan.
+    """
+    if len(deformed) != len(prompts):
+        raise ValueError(f"compute_metrics: {len(deformed)} meshes but {len(prompts)} prompts")
+    import jax.numpy as jnp
+
+    from .priors import world
+    from .render import plan_capacity
+
+    results = [{"prompt": p, **quality_metrics(V0, V1, F)} for p, V1 in zip(prompts, deformed)]
+    meshes = [V0, *deformed]
+    jobs = {}  # name -> (cameras, lights, size)
+    if clip is not None and clip_views > 0:
+        jobs["clip"] = (*clip_score_cameras(clip_views), int(clip.config.vision.image_size))
+    if evaluator is not None and evaluator_views > 0:
+        jobs["evaluator"] = (*evaluator_cameras(evaluator_views, seed=seed), int(evaluator.config.resolution))
+    settings = {}
+    for size in {job[2] for job in jobs.values()}:
+        cams = _concat(*(job[0] for job in jobs.values() if job[2] == size))
+        plans = [plan_capacity(jnp.asarray(V, jnp.float32), jnp.asarray(F, jnp.int32), cams, resolution=size) for V in meshes]
+        settings[size] = max(plans, key=lambda s: s.pair_capacity)
+    images = {name: [render_views(V, F, cams, lights, size=size, settings=settings[size]) for V in meshes]
+              for name, (cams, lights, size) in jobs.items()}
+    if "clip" in images:
+        feats = [clip_image_embeddings(clip, im) for im in images["clip"]]
+        text = clip_text_embeddings(clip, prompts) if text_features is None else np.asarray(text_features)
+        for r, f, t in zip(results, feats[1:], text):
+            r["clip_score"] = float(np.mean(f @ t))
+            r["clip_score_source"] = float(np.mean(feats[0] @ t))
+            r["clip_views"] = clip_views
+    if "evaluator" in images:
+        src, outs = images["evaluator"][0], images["evaluator"][1:]
+        for r, p, im in zip(results, prompts, outs):
+            try:
+                species = world.parse_species(p)
+            except ValueError:
+                r["species"] = None  # the prompt names no (or several) tiny-world species
+                continue
+            r.update(evaluator_metrics(evaluator, src, im, species=species))
+    return results
+
+
+# --- meshes in the source's frame -----------------------------------------------------------------------------------------
+
+
+def load_deformed(path: str | Path, source) -> np.ndarray:
+    """(V, 3) vertices of a deformed copy of ``source`` (a loaded Mesh) in the source's normalised, merged layout.
+
+    The file must have the source's faces in the source's order (as ``save_mesh`` writes them); its vertices are
+    matched to the source's through the face corners, so vertex order and UV-seam splits do not matter.
+    """
+    from .geometry import MeshError, load_mesh
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # non-manifold notes about the deformed mesh are not ours to report
+        raw = load_mesh(path, normalize=False).source
+    src = source.source
+    if raw.raw_faces.shape != src.raw_faces.shape:
+        raise MeshError(path, f"has {raw.raw_faces.shape[0]} faces, the source {src.path} has {src.raw_faces.shape[0]}: "
+                              "not a deformation of the source (same faces needed)")
+    corners = raw.raw_vertices[raw.raw_faces]  # (Fr, 3, 3), file frame
+    merged = src.raw_to_merged[src.raw_faces]  # (Fr, 3)
+    ok = merged >= 0
+    V = np.zeros((source.n_vertices, 3))
+    V[merged[ok]] = corners[ok]
+    extent = float(np.ptp(corners.reshape(-1, 3), axis=0).max()) or 1.0
+    if np.abs(V[merged[ok]] - corners[ok]).max() > 1e-6 * extent:
+        raise MeshError(path, f"its faces do not correspond to the source {src.path}'s (a vertex shared by faces of the source "
+                              "is split in this file): not a deformation of the source")
+    return (V @ src.rotation.T - src.center) / src.scale
+
+
+def jsonable(value: Any) -> Any:
+    """Plain JSON values: numpy scalars as Python numbers, non-finite floats as None, tuples as lists."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, (np.generic, np.ndarray)) and np.ndim(value) == 0:
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def write_json(path: str | Path, doc: Any) -> Path:
+    """Write ``doc`` as indented strict JSON (see :func:`jsonable`) to ``path``."""
+    path = Path(path)
+    path.write_text(json.dumps(jsonable(doc), indent=2, allow_nan=False) + "\n", encoding="utf-8")
+    return path
+
+
+# --- command line ------------------------------------------------------------------------------------------------------
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):
+        raise UsageError(message)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(
+        prog="python -m posealign_jax.evaluate",
+        description="Metrics of deformed meshes against their source: CLIP score over 180 azimuths, Gaussian-curvature "
+        "similarity, mean aspect ratio, self-intersection ratio, volume relative to the source, and in the tiny world "
+        f"the evaluator's species accuracy and pose-kept rate. {LPIPS_NOTE}.",
+        epilog="Give either --source with one --mesh per --prompt, or --run DIR (a folder written by "
+        "python -m posealign_jax.run: its config.json, source.obj and <prompt>/mesh.obj). Errors: one line, exit status 2.",
+    )
+    p.add_argument("--source", type=Path, help="the source mesh (OBJ, PLY, OFF, STL, GLB)")
+    p.add_argument("--mesh", "--deformed", dest="meshes", action="append", type=Path, default=[],
+                   help="a deformed mesh with the source's faces (e.g. a run's mesh.obj); repeatable, one per --prompt")
+    p.add_argument("--prompt", dest="prompts", action="append", default=[], help="the prompt of the matching --mesh; repeatable")
+    p.add_argument("--run", type=Path, help="a run folder of python -m posealign_jax.run (instead of --source/--mesh/--prompt)")
+    p.add_argument("--clip", default=None,
+                   help="CLIP for the CLIP score: 'tiny' (the shipped tiny priors' CLIP), a tiny bundle folder, a transformers "
+                   "CLIP snapshot folder, or 'none' (default: the run's CLIP with --run, else 'tiny'; skipped with a note "
+                   "when the default tiny priors are absent)")
+    p.add_argument("--evaluator", default=None,
+                   help="species/pose evaluator: 'tiny', a tiny bundle folder, or 'none' (default: the run's tiny bundle with "
+                   "--run, else 'tiny' when the shipped tiny priors exist)")
+    p.add_argument("--views", type=int, default=CLIP_SCORE_VIEWS, help=f"CLIP-score azimuths (default {CLIP_SCORE_VIEWS})")
+    p.add_argument("--evaluator-views", type=int, default=EVALUATOR_VIEWS,
+                   help=f"random views judged by the evaluator (default {EVALUATOR_VIEWS})")
+    p.add_argument("--up", default=None, help="the files' up axis (x, y, z, -x, -y, -z), re-oriented to +y (default: y; "
+                   "with --run: the run's)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the evaluator's cameras (default 0)")
+    p.add_argument("--json", type=Path, default=None, help="also write the results as JSON to this file (default: none)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
+    return p
+
+
+def bundle_root(spec: str) -> Path | None:
+    """The tiny bundle folder a spec names ('tiny' or a folder with MANIFEST.json), else None."""
+    from .priors import _bundle
+
+    if spec == "tiny":
+        return _bundle.SHIPPED / "tiny"
+    return Path(spec) if (Path(spec) / _bundle.MANIFEST).is_file() else None
+
+
+def load_tiny(spec: str | Path, *, what: str, prog: str = "evaluate"):
+    """``priors.load(spec)`` with loader errors as one-line UsageErrors and trial warnings printed as one line."""
+    from . import priors
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", priors.TrialPriorsWarning)
+        try:
+            tiny = priors.load(spec)
+        except (FileNotFoundError, ValueError, OSError) as err:
+            raise UsageError(f"{what} {spec}: {err}") from None
+    for w in caught:
+        if issubclass(w.category, priors.TrialPriorsWarning):
+            print(f"{prog}: warning: {str(w.message).splitlines()[0]}", file=sys.stderr)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return tiny
+
+
+def load_clip_spec(spec: str, *, what: str = "--clip", prog: str = "evaluate"):
+    """A CLIP from 'tiny', a tiny bundle folder or a transformers snapshot folder (UsageError on failure)."""
+    root = bundle_root(spec)
+    if root is not None:
+        return load_tiny(spec if spec == "tiny" else root, what=what, prog=prog).clip
+    from .models import load_clip
+
+    try:
+        clip = load_clip(spec)
+    except (FileNotFoundError, ValueError, OSError) as err:
+        raise UsageError(f"{what} {spec}: {err}") from None
+    if clip.tokenizer is None:
+        raise UsageError(f"{what} {spec}: the CLIP snapshot has no tokenizer (vocab.json, merges.txt)")
+    return clip
+
+
+def _inputs(args) -> tuple[Path, list[Path], list[str], str | None, str | None, str | None]:
+    """(source, meshes, prompts, up, clip spec, evaluator spec) from --run or the explicit flags."""
+    if args.run is not None:
+        if args.source is not None or args.meshes or args.prompts:
+            raise UsageError("give either --run or --source/--mesh/--prompt, not both")
+        cfg_path = args.run / "config.json"
+        try:
+            cfg = json.loads(cfg_path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as err:
+            raise UsageError(f"--run {args.run}: no readable config.json of python -m posealign_jax.run ({err})") from None
+        if cfg.get("tool") != "posealign_jax.run":
+            raise UsageError(f"--run {args.run}: {cfg_path} was not written by python -m posealign_jax.run")
+        slugs = [p["slug"] for p in cfg["prompts"]]
+        meshes = [args.run / s / "mesh.obj" for s in slugs]
+        missing = [str(m) for m in meshes if not m.is_file()]
+        if missing:
+            raise UsageError(f"--run {args.run}: the run has not finished ({', '.join(missing)} missing; continue it with --resume)")
+        models = cfg.get("models", {})
+        up = args.up if args.up is not None else cfg.get("mesh", {}).get("up")
+        clip = args.clip if args.clip is not None else models.get("clip_spec")
+        ev = args.evaluator if args.evaluator is not None else models.get("evaluator_spec") or "none"
+        return args.run / "source.obj", meshes, [p["text"] for p in cfg["prompts"]], up, clip, ev
+    if args.source is None:
+        raise UsageError("give --source with --mesh/--prompt pairs, or --run DIR")
+    if not args.meshes:
+        raise UsageError("give at least one --mesh (a deformed copy of --source) with its --prompt")
+    if len(args.meshes) != len(args.prompts):
+        raise UsageError(f"{len(args.meshes)} --mesh but {len(args.prompts)} --prompt: give one prompt per mesh, in order")
+    return args.source, list(args.meshes), list(args.prompts), args.up, args.clip, args.evaluator
+
+
+def _shipped_tiny_exists() -> bool:
+    from .priors import _bundle
+
+    return (_bundle.SHIPPED / "tiny" / _bundle.MANIFEST).is_file()
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Load the meshes and models, compute the metrics; returns the JSON document (UsageError on bad input)."""
+    from .geometry import MeshError, load_mesh
+
+    source_path, mesh_paths, prompts, up, clip_spec, ev_spec = _inputs(args)
+    for i, p in enumerate(prompts):
+        if not str(p).strip():
+            raise UsageError(f"prompt {i + 1} is empty")
+    if args.views < 0 or args.evaluator_views < 0:
+        raise UsageError("--views and --evaluator-views must be non-negative")
+    if args.json is not None and args.json.exists() and not args.overwrite:
+        raise UsageError(f"--json {args.json} already exists; pass --overwrite to replace it")
+    try:
+        source = load_mesh(source_path, up=up)
+        deformed = [load_deformed(m, source) for m in mesh_paths]
+    except MeshError as err:
+        raise UsageError(str(err)) from None
+    notes = [LPIPS_NOTE]
+    clip = None
+    if clip_spec is None:  # the default: the shipped tiny CLIP when it exists
+        if _shipped_tiny_exists():
+            clip_spec = "tiny"
+        else:
+            notes.append("CLIP score skipped: the tiny priors are not shipped and no --clip was given")
+    if clip_spec not in (None, "none") and args.views > 0:
+        clip = load_clip_spec(clip_spec)
+    evaluator = None
+    if ev_spec is None:
+        ev_spec = "tiny" if _shipped_tiny_exists() else "none"
+        if ev_spec == "none":
+            notes.append("evaluator metrics skipped: the tiny priors are not shipped and no --evaluator was given")
+    if ev_spec != "none" and args.evaluator_views > 0:
+        root = bundle_root(ev_spec)
+        if root is None:
+            raise UsageError(f"--evaluator {ev_spec}: not a tiny bundle folder (no MANIFEST.json); give 'tiny', a bundle folder or 'none'")
+        evaluator = load_tiny(ev_spec if ev_spec == "tiny" else root, what="--evaluator").evaluator
+    results = compute_metrics(np.asarray(source.vertices), deformed, np.asarray(source.faces), prompts, clip=clip,
+                              evaluator=evaluator, clip_views=args.views, evaluator_views=args.evaluator_views, seed=args.seed)
+    for r, m in zip(results, mesh_paths):
+        r["mesh"] = str(m)
+    doc = {
+        "source": str(source_path),
+        "up": up,
+        "clip": clip_spec if clip is not None else None,
+        "evaluator": ev_spec if evaluator is not None else None,
+        "lpips": None,
+        "notes": notes,
+        "results": results,
+    }
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        write_json(args.json, doc)
+    return doc
+
+
+TABLE_COLUMNS = (
+    ("prompt", "prompt", "{}"),
+    ("clip_score", "CLIP", "{:.3f}"),
+    ("gaussian_curvature_similarity", "curv.sim", "{:.3f}"),
+    ("mean_aspect_ratio", "aspect", "{:.3f}"),
+    ("self_intersection_ratio", "self-int", "{:.4f}"),
+    ("volume_ratio", "volume", "{:.3f}"),
+    ("species_accuracy", "species", "{:.2f}"),
+    ("pose_kept", "pose kept", "{:.2f}"),
+)
+
+
+def format_table(results: Sequence[dict[str, Any]]) -> str:
+    """The results as an aligned text table (``-`` for metrics not computed)."""
+    rows = [[h for _, h, _ in TABLE_COLUMNS]]
+    for r in results:
+        rows.append([fmt.format(r[k]) if r.get(k) is not None else "-" for k, _, fmt in TABLE_COLUMNS])
+    widths = [max(len(row[c]) for row in rows) for c in range(len(TABLE_COLUMNS))]
+    return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status (0, or 2 after a one-line error on stderr)."""
+    try:
+        args = _parser().parse_args(argv)
+        doc = run(args)
+    except UsageError as exc:
+        print(f"evaluate: error: {exc}", file=sys.stderr)
+        return USAGE_ERROR
+    except SystemExit as exc:  # --help
+        return int(exc.code or 0)
+    print(format_table(doc["results"]))
+    for note in doc["notes"]:
+        print(f"note: {note}")
+    if args.json is not None:
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

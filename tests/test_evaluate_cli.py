@@ -1,0 +1,108 @@
+"""``python -m posealign_jax.evaluate`` in-process: a run folder (metrics finite, equal to the run's own metrics.json),
+explicit meshes against hand-computed values (volume of a scaled copy, curvature of a similar mesh), the error policy,
+``--help`` (LPIPS not implemented)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_run_cli import PROMPTS, SYSTEMS, args_for, build_bundle, read_obj, write_uv_obj
+
+from posealign_jax import evaluate, run
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    """A random tiny bundle, a UV creature OBJ and a zero-step run folder of it (no optimisation to compile)."""
+    root = tmp_path_factory.mktemp("evaluate_cli")
+    bundle, mesh = build_bundle(root / "bundle"), write_uv_obj(root / "creature.obj")
+    out = root / "run"
+    assert run.main(args_for(bundle, mesh, out, "--stage1-steps", "0", "--stage2-steps", "0"), systems=SYSTEMS) == 0
+    return {"bundle": bundle, "mesh": mesh, "run": out, "root": root}
+
+
+def write_moved_copy(path, source, *, scale: float, shift, permute: bool = True):
+    """The source OBJ scaled by ``scale`` about the origin and moved by ``shift``, its vertex lines permuted (faces
+    re-indexed), so that only the face corners tie it to the source."""
+    v, uv, f = read_obj(source)
+    order = np.random.default_rng(0).permutation(len(v)) if permute else np.arange(len(v))
+    inverse = np.argsort(order)
+    v2 = (v * scale + np.asarray(shift))[order]
+    lines = [f"v {x:.12g} {y:.12g} {z:.12g}\n" for x, y, z in v2] + [f"vt {a:.9g} {b:.9g}\n" for a, b in uv[order]]
+    lines += [f"f {a}/{a} {b}/{b} {c}/{c}\n" for a, b, c in inverse[f] + 1]
+    path.write_text("".join(lines))
+    return path
+
+
+def test_evaluate_a_run_folder(files, tmp_path, capsys):
+    out_json = tmp_path / "eval.json"
+    argv = ["--run", str(files["run"]), "--views", "4", "--evaluator-views", "2", "--json", str(out_json)]
+    assert evaluate.main(argv) == 0
+    doc = json.loads(out_json.read_text())
+    assert [r["prompt"] for r in doc["results"]] == PROMPTS and doc["lpips"] is None
+    assert any("LPIPS is not implemented" in n for n in doc["notes"])
+    for r in doc["results"]:
+        for key in ("clip_score", "clip_score_source", "gaussian_curvature_similarity", "mean_aspect_ratio",
+                    "self_intersection_ratio", "volume_ratio", "species_accuracy", "pose_kept"):
+            assert r[key] is not None and np.isfinite(r[key]), key
+        # zero steps: the deformed mesh is the source
+        np.testing.assert_allclose([r["gaussian_curvature_similarity"], r["volume_ratio"]], [1.0, 1.0], atol=1e-6)
+        np.testing.assert_allclose(r["clip_score"], r["clip_score_source"], atol=1e-5)
+        # the run wrote the same metrics (one implementation, the same cameras)
+        m = json.loads((files["run"] / run.slugify(r["prompt"]) / "metrics.json").read_text())
+        for key in ("clip_score", "volume_ratio", "mean_aspect_ratio", "species_accuracy", "pose_kept"):
+            np.testing.assert_allclose(r[key], m[key], atol=1e-4, err_msg=key)
+    table = capsys.readouterr().out
+    assert "curv.sim" in table and "a giraffe" in table and "a pig" in table
+    # the JSON is never overwritten silently
+    assert evaluate.main(argv) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+def test_evaluate_explicit_meshes_against_hand_computed_values(files, tmp_path, capsys):
+    scaled = write_moved_copy(tmp_path / "scaled.obj", files["mesh"], scale=1.1, shift=(0.5, -2.0, 1.0))
+    same = write_moved_copy(tmp_path / "same.obj", files["mesh"], scale=1.0, shift=(0.0, 0.0, 0.0))
+    argv = ["--source", str(files["mesh"]), "--mesh", str(scaled), "--prompt", "a giraffe", "--deformed", str(same),
+            "--prompt", "a pig", "--clip", "none", "--evaluator", "none", "--json", str(tmp_path / "e.json")]
+    assert evaluate.main(argv) == 0
+    big, ident = json.loads((tmp_path / "e.json").read_text())["results"]
+    np.testing.assert_allclose(big["volume_ratio"], 1.1**3, rtol=1e-6)  # a similar copy: volume × s³, curvature kept
+    np.testing.assert_allclose(big["gaussian_curvature_similarity"], 1.0, atol=1e-9)
+    np.testing.assert_allclose(big["mean_aspect_ratio"], big["source_mean_aspect_ratio"], rtol=1e-6)
+    np.testing.assert_allclose(ident["volume_ratio"], 1.0, rtol=1e-9)
+    assert big["self_intersection_ratio"] == big["source_self_intersection_ratio"] == 0.0
+    assert big.get("clip_score") is None and big.get("species_accuracy") is None
+    v0 = evaluate.signed_volume(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]), np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    np.testing.assert_allclose(v0, 1 / 6)  # the unit tetrahedron, outward-oriented
+
+
+def test_evaluate_bad_input_is_one_line_and_exit_2(files, tmp_path, capsys):
+    import trimesh
+
+    other = tmp_path / "sphere.obj"
+    trimesh.creation.icosphere(2).export(other)
+    not_run = tmp_path / "not_run"
+    not_run.mkdir()
+    cases = [
+        (["--source", str(files["mesh"]), "--mesh", str(other), "--mesh", str(other), "--prompt", "a pig"], "one prompt per mesh"),
+        (["--source", str(tmp_path / "nope.obj"), "--mesh", str(other), "--prompt", "a pig"], "file not found"),
+        (["--source", str(files["mesh"]), "--mesh", str(other), "--prompt", "a pig", "--clip", "none"], "not a deformation of the source"),
+        (["--source", str(files["mesh"]), "--mesh", str(files["mesh"]), "--prompt", ""], "prompt 1 is empty"),
+        (["--run", str(not_run)], "config.json"),
+        (["--run", str(files["run"]), "--source", str(files["mesh"])], "not both"),
+        (["--source", str(files["mesh"]), "--mesh", str(files["mesh"]), "--prompt", "a pig", "--clip", str(not_run)], "--clip"),
+        (["--source", str(files["mesh"]), "--mesh", str(files["mesh"]), "--prompt", "a pig", "--clip", "none",
+          "--evaluator", str(not_run)], "not a tiny bundle"),
+    ]
+    for argv, expected in cases:
+        assert evaluate.main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("evaluate: error:") and expected in err, (argv, err)
+
+
+def test_evaluate_help_says_lpips_is_not_implemented(capsys):
+    assert evaluate.main(["--help"]) == 0
+    text = capsys.readouterr().out
+    assert "LPIPS is not implemented" in text and "--run" in text and "(default 180)" in text

@@ -1,0 +1,341 @@
+"""``python -m posealign_jax.run`` in-process (one JAX compilation shared by every test): outputs, zero steps, resume,
+the output-folder policy, bad input and non-finite values (one line on stderr, exit 2), ``--help``.
+
+The priors are a random-weights tiny bundle at 16² whose MANIFEST recommends 2 + 2 steps at 1 view, and the mesh a
+~600-face creature written as a UV-textured OBJ in a frame other than the normalised one.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from PIL import Image
+
+from posealign_jax import priors, run
+from posealign_jax.priors import world
+
+RES = 16
+RECOMMENDED = {"resolution": RES, "stage1_steps": 2, "stage2_steps": 2, "stage1_views": 1, "stage2_views": 1, "guidance_scale": 10.0}
+PROMPTS = ["a giraffe", "a pig"]
+ZERO_STEP_RTOL = 1e-6  # acceptance: zero steps give back the input mesh (original frame)
+RESUME_TOL = 1e-5  # acceptance: resumed == uninterrupted
+# One Poisson system per mesh for every in-process run: jitted steps hash the host factorisation by identity, so a
+# fresh system per call would recompile both stages each time.
+SYSTEMS: dict = {}
+
+
+def main(argv) -> int:
+    return run.main(argv, systems=SYSTEMS)
+
+
+def _own_tokens(tokenize, prompt: str) -> list[int]:
+    """Token ids of ``prompt`` that no other prompt of the run (nor the empty or base prompt) uses."""
+    ids = lambda texts: set(np.asarray(tokenize(texts)).ravel().tolist())  # noqa: E731
+    own = ids([prompt, prompt + ", a 3d rendering"])
+    others = ids([p for p in PROMPTS if p != prompt] + [p + ", a 3d rendering" for p in PROMPTS if p != prompt] + ["", ", a 3d rendering"])
+    assert own - others, f"{prompt!r} has no token of its own"
+    return sorted(own - others)
+
+
+def build_bundle(path, *, nan_in: str | None = None, nan_prompt: str = "a pig"):
+    """A random tiny bundle (the layout ``priors.load`` reads). ``nan_in="clip"`` / ``"t5"``: the embeddings of
+    ``nan_prompt``'s own tokens are NaN in CLIP (its Stage I loss is NaN) or in the T5 (its Stage II SDS is NaN)."""
+    from posealign_jax.models import CLIP, T5Encoder, clip_from_config, t5_from_config, unet_from_config
+    from posealign_jax.priors import _train_clip as tc
+    from posealign_jax.priors import _train_diffusion as td
+    from posealign_jax.priors._evaluator import EvaluatorConfig, init_evaluator
+    from posealign_jax.priors._vocab import build_clip_tokenizer, build_t5_tokenizer
+
+    def poison(params, keys, rows):
+        if not keys:
+            return {**params, "embedding": params["embedding"].at[jnp.asarray(rows)].set(jnp.nan)}
+        return {**params, keys[0]: poison(params[keys[0]], keys[1:], rows)}
+
+    clip_cfg = tc.ClipTrainConfig(width=32, vision_layers=1, text_layers=1, heads=2, projection_dim=16)
+    if_cfg = td.DiffusionTrainConfig(block_out_channels=(16, 32), attention_head_dim=16, cross_attention_dim=32, text_width=16,
+                                     text_heads=2, text_ff=32, text_layers=1, max_length=32)
+    clip_tok, t5_tok = build_clip_tokenizer(max_length=24), build_t5_tokenizer(max_length=32)
+    unet = unet_from_config(td.unet_config(if_cfg, resolution=RES), key=jax.random.PRNGKey(0))
+    t5 = t5_from_config(td.t5_config(if_cfg, vocab_size=int(t5_tok._sp.GetPieceSize())), key=jax.random.PRNGKey(1))
+    t5_params = t5.params
+    if nan_in == "t5":
+        t5_params = poison(t5_params, ["shared"], _own_tokens(lambda t: t5_tok(t)[0], nan_prompt))
+    t5 = T5Encoder(params=t5_params, config=t5.config, tokenizer=t5_tok)
+    arch = tc.tiny_clip_config(clip_cfg, resolution=RES, vocab_size=len(clip_tok.vocab), bos=clip_tok.vocab[clip_tok.bos_token],
+                               eos=clip_tok.eos_token_id)
+    clip_params = clip_from_config(arch, key=jax.random.PRNGKey(2)).params
+    if nan_in == "clip":
+        clip_params = poison(clip_params, ["text_model", "embeddings", "token_embedding"], _own_tokens(clip_tok, nan_prompt))
+    clip = CLIP(params=clip_params, config=arch, tokenizer=clip_tok)
+    evaluator = init_evaluator(EvaluatorConfig(widths=(8,), hidden=8, resolution=RES), key=jax.random.PRNGKey(3))
+    priors.save_bundle(path, unet=unet, text_encoder=t5, clip=clip, evaluator=evaluator, scheduler_config=td.scheduler_config(if_cfg),
+                       status="random", metrics={"note": "random weights"}, training={}, data={}, recommended=RECOMMENDED)
+    return path
+
+
+def write_uv_obj(path, *, faces: int = 600):
+    """A small creature as an OBJ with per-vertex UVs, scaled and moved out of the normalised frame; returns the path."""
+    mesh = world.make_creature("teddy_bear", "sitting", seed=world.HELD_OUT.seed_start, target_faces=faces)
+    V = np.asarray(mesh.vertices) * 2.5 + np.array([0.3, -1.0, 4.0])
+    uv = (V[:, [0, 2]] - V[:, [0, 2]].min(0)) / np.ptp(V[:, [0, 2]], axis=0)
+    lines = [f"v {x:.9g} {y:.9g} {z:.9g}\n" for x, y, z in V] + [f"vt {u:.9g} {w:.9g}\n" for u, w in uv]
+    lines += [f"f {a}/{a} {b}/{b} {c}/{c}\n" for a, b, c in np.asarray(mesh.faces) + 1]
+    path.write_text("".join(lines))
+    return path
+
+
+def read_obj(path):
+    """(positions (n, 3), uvs (m, 2), faces (F, 3) 0-based position indices) of a triangle OBJ."""
+    v, vt, f = [], [], []
+    for line in path.read_text().splitlines():
+        parts = line.split()
+        if not parts:
+            continue
+        if parts[0] == "v":
+            v.append([float(x) for x in parts[1:4]])
+        elif parts[0] == "vt":
+            vt.append([float(x) for x in parts[1:3]])
+        elif parts[0] == "f":
+            f.append([int(c.split("/")[0]) - 1 for c in parts[1:4]])
+    return np.array(v), np.array(vt), np.array(f)
+
+
+def corners(path):
+    """(F, 3, 3) face-corner positions of an OBJ (independent of its vertex order)."""
+    v, _, f = read_obj(path)
+    return v[f]
+
+
+def args_for(bundle, mesh, out, *extra):
+    return ["--mesh", str(mesh), "--out", str(out), "--model", str(bundle), "--clip", "tiny",
+            *[a for p in PROMPTS for a in ("--prompt", p)], "--picture-size", "32", "--turntable-frames", "4",
+            "--score-views", "4", "--evaluator-views", "2", "--checkpoint-every", "1", "--quiet", *extra]
+
+
+def one_error_line(err: str) -> str:
+    """The stderr of a failed call: exactly one ``run: error:`` line, no traceback; returns it."""
+    assert "Traceback" not in err, err
+    lines = [line for line in err.splitlines() if line.startswith("run: error:")]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    root = tmp_path_factory.mktemp("run_cli")
+    return {"bundle": build_bundle(root / "bundle"), "mesh": write_uv_obj(root / "creature.obj"), "root": root}
+
+
+# The fast tests optimise Stage I only (--stage2-steps 0: Stage II is then the identity and never compiles); the slow
+# test at the end runs both stages (the bundle's recommended 2 + 2 steps) through the same checks.
+STAGE1_ONLY = ("--stage2-steps", "0")
+
+
+@pytest.fixture(scope="module")
+def stage1_run(files):
+    """An uninterrupted run: 2 prompts, 2 Stage I steps at 1 view (the bundle's recommendation), no Stage II steps."""
+    out = files["root"] / "stage1"
+    assert main(args_for(files["bundle"], files["mesh"], out, *STAGE1_ONLY)) == 0
+    return out
+
+
+def check_outputs(out, files, *, steps):
+    """Every file of a finished run exists and is valid; returns the parsed metrics per prompt."""
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["tool"] == "posealign_jax.run" and cfg["status"] == "done" and cfg["failures"] == []
+    assert cfg["settings"]["prompts"] == PROMPTS and cfg["settings"]["preset"] == "posealign" and "jax" in cfg["versions"]
+    s1, s2 = cfg["settings"]["run_config"]["stage1"], cfg["settings"]["run_config"]["stage2"]
+    assert (s1["steps"], s2["steps"]) == steps
+    assert (s1["views"], s1["resolution"], s2["views"], s2["resolution"], s2["guidance_scale"]) == (1, RES, 1, RES, 10.0)
+    assert cfg["value_origin"]["stage1.steps"] == "recommended" and cfg["value_origin"]["stage2.views"] == "recommended"
+    assert (out / "source.obj").is_file() and (out / "checkpoints" / "stage1.npz").is_file()
+    src_v, src_uv, src_f = read_obj(files["mesh"])
+    metrics = {}
+    for slug, prompt in zip(("a_giraffe", "a_pig"), PROMPTS):
+        folder = out / slug
+        v, uv, f = read_obj(folder / "mesh.obj")
+        assert f.shape == src_f.shape and uv.shape == src_uv.shape
+        np.testing.assert_allclose(uv[f], src_uv[src_f], atol=1e-8)  # UVs kept, corner for corner
+        assert np.isfinite(v).all() and np.abs(corners(folder / "mesh.obj") - corners(files["mesh"])).max() > 0
+        assert corners(folder / "stage1.obj").shape == src_v[src_f].shape
+        for name, size in (("renders.png", (96 + 4 * 32, 36 + 3 * 32)), ("loss.png", None)):
+            with Image.open(folder / name) as img:
+                img.verify()
+            with Image.open(folder / name) as img:
+                assert img.format == "PNG" and (size is None or img.size == size)
+        with Image.open(folder / "turntable.gif") as gif:
+            assert gif.format == "GIF" and gif.n_frames == 4 and gif.size == (32, 32)
+        m = json.loads((folder / "metrics.json").read_text())
+        assert m["prompt"] == prompt and m["failed"] is False and m["steps_run"] == dict(zip(("stage1", "stage2"), steps))
+        for key in ("gaussian_curvature_similarity", "mean_aspect_ratio", "self_intersection_ratio", "volume_ratio", "clip_score",
+                    "clip_score_source"):
+            assert np.isfinite(m[key]), key
+        assert m["species"] == world.parse_species(prompt) and 0 <= m["species_accuracy"] <= 1 and 0 <= m["pose_kept"] <= 1
+        assert m["source_pose"] in world.POSES and m["wall_time_s"]["stage1"] > 0
+        assert json.loads((folder / "config.json").read_text())["prompt"] == prompt
+        metrics[slug] = m
+    return metrics
+
+
+def test_run_writes_every_output(stage1_run, files):
+    check_outputs(stage1_run, files, steps=(2, 0))
+    # Stage II ran no step: the final mesh is Stage I's
+    np.testing.assert_allclose(corners(stage1_run / "a_pig" / "mesh.obj"), corners(stage1_run / "a_pig" / "stage1.obj"), atol=1e-7)
+
+
+def test_zero_steps_give_back_the_input_mesh(files, capsys):
+    out = files["root"] / "zero"
+    zero = ("--stage1-steps", "0", "--stage2-steps", "0")
+    assert main(args_for(files["bundle"], files["mesh"], out, *zero)) == 0
+    src = corners(files["mesh"])
+    scale = np.ptp(src.reshape(-1, 3), axis=0).max()
+    for name in ("mesh.obj", "stage1.obj"):
+        got = corners(out / "a_pig" / name)
+        assert np.abs(got - src).max() <= ZERO_STEP_RTOL * scale, name
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["value_origin"]["stage1.steps"] == "flag" and cfg["settings"]["run_config"]["stage1"]["steps"] == 0
+    # the folder policy on a folder this tool wrote: refused without a flag, replaced with --overwrite
+    capsys.readouterr()
+    assert main(args_for(files["bundle"], files["mesh"], out, *zero)) == 2
+    assert "already exists" in one_error_line(capsys.readouterr().err)
+    stale = out / "a_pig" / "stale.txt"
+    stale.write_text("x")  # inside a prompt folder: part of the run, replaced with it
+    assert main(args_for(files["bundle"], files["mesh"], out, *zero, "--overwrite")) == 0
+    assert not stale.exists() and (out / "a_pig" / "mesh.obj").is_file()
+    # --resume with other settings is refused, naming what differs
+    assert main(args_for(files["bundle"], files["mesh"], out, *zero, "--resume", "--seed", "3")) == 2
+    assert "seed" in one_error_line(capsys.readouterr().err)
+    # a file the tool did not write at the top level: --overwrite refuses
+    (out / "notes.txt").write_text("mine")
+    assert main(args_for(files["bundle"], files["mesh"], out, *zero, "--overwrite")) == 2
+    assert "notes.txt" in one_error_line(capsys.readouterr().err) and (out / "notes.txt").read_text() == "mine"
+
+
+def test_never_overwrites_a_foreign_folder(files, capsys):
+    out = files["root"] / "foreign"
+    out.mkdir()
+    (out / "thesis.tex").write_text("precious")
+    assert main(args_for(files["bundle"], files["mesh"], out)) == 2
+    assert "already exists and is not empty" in one_error_line(capsys.readouterr().err)
+    assert main(args_for(files["bundle"], files["mesh"], out, "--overwrite")) == 2
+    assert "not created by posealign_jax.run" in one_error_line(capsys.readouterr().err)
+    assert main(args_for(files["bundle"], files["mesh"], out, "--resume")) == 2
+    assert "not a run folder" in one_error_line(capsys.readouterr().err)
+    assert sorted(p.name for p in out.iterdir()) == ["thesis.tex"] and (out / "thesis.tex").read_text() == "precious"
+
+
+def interrupt_and_resume(files, out, reference, *stops, extra=()):
+    """Run with each ``--stop-after`` of ``stops`` (resuming from the second on), then resume to the end; the meshes
+    must equal the uninterrupted ``reference`` run's."""
+    for k, stop in enumerate(stops):
+        argv = args_for(files["bundle"], files["mesh"], out, *extra, "--stop-after", str(stop), *(("--resume",) if k else ()))
+        assert main(argv) == 0
+        assert json.loads((out / "config.json").read_text())["status"] == "stopped" and not (out / "a_pig" / "mesh.obj").exists()
+    assert main(args_for(files["bundle"], files["mesh"], out, *extra, "--resume")) == 0
+    for slug in ("a_giraffe", "a_pig"):
+        for name in ("stage1.obj", "mesh.obj"):
+            np.testing.assert_allclose(corners(out / slug / name), corners(reference / slug / name), atol=RESUME_TOL, err_msg=f"{slug}/{name}")
+
+
+def test_resume_ends_where_an_uninterrupted_run_ends(stage1_run, files):
+    interrupt_and_resume(files, files["root"] / "cut", stage1_run, 1, extra=STAGE1_ONLY)  # stopped inside Stage I
+
+
+def test_non_finite_values_stop_that_prompt_keep_its_last_good_mesh_and_exit_2(files, capsys):
+    """CLIP embeds 'a pig' as NaN: its Stage I stops at step 0 (kept: the source) while 'a giraffe' runs on."""
+    out = files["root"] / "nan_clip"
+    assert main(args_for(build_bundle(files["root"] / "nan_clip_bundle", nan_in="clip"), files["mesh"], out, *STAGE1_ONLY)) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "Stage I:" in line and "'a pig'" in line and "non-finite" in line and "giraffe" not in line
+    pig = json.loads((out / "a_pig" / "metrics.json").read_text())
+    giraffe = json.loads((out / "a_giraffe" / "metrics.json").read_text())
+    assert pig["failed"] and pig["steps_run"] == {"stage1": 0, "stage2": 0} and "step 0" in pig["failures"][0]
+    assert not giraffe["failed"] and giraffe["steps_run"] == {"stage1": 2, "stage2": 0}
+    src = corners(files["mesh"])
+    assert np.abs(corners(out / "a_pig" / "mesh.obj") - src).max() <= ZERO_STEP_RTOL * np.ptp(src.reshape(-1, 3), axis=0).max()
+    assert np.abs(corners(out / "a_giraffe" / "mesh.obj") - src).max() > 0
+    assert json.loads((out / "config.json").read_text())["status"] == "failed"
+
+
+@pytest.mark.slow
+def test_two_stage_job_outputs_resume_and_non_finite(files, capsys):
+    """Both stages (recommended 2 + 2 steps): outputs, a resume stopped inside each stage, a NaN in Stage II only."""
+    full = files["root"] / "full"
+    assert main(args_for(files["bundle"], files["mesh"], full)) == 0
+    check_outputs(full, files, steps=(2, 2))
+    assert (full / "checkpoints" / "stage2.npz").is_file()
+    assert np.abs(corners(full / "a_pig" / "mesh.obj") - corners(full / "a_pig" / "stage1.obj")).max() > 0
+    interrupt_and_resume(files, files["root"] / "cut2", full, 1, 3)  # inside Stage I, then inside Stage II
+    out = files["root"] / "nan_t5"
+    capsys.readouterr()
+    assert main(args_for(build_bundle(files["root"] / "nan_t5_bundle", nan_in="t5"), files["mesh"], out)) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "Stage II:" in line and "'a pig'" in line and "giraffe" not in line
+    pig = json.loads((out / "a_pig" / "metrics.json").read_text())
+    assert pig["failed"] and pig["steps_run"] == {"stage1": 2, "stage2": 0}
+    assert json.loads((out / "a_giraffe" / "metrics.json").read_text())["steps_run"] == {"stage1": 2, "stage2": 2}
+    # the pig's last good mesh is its Stage I result
+    np.testing.assert_allclose(corners(out / "a_pig" / "mesh.obj"), corners(out / "a_pig" / "stage1.obj"), atol=1e-7)
+
+
+@pytest.fixture
+def no_shipped_tiny(tmp_path, monkeypatch):
+    """As if the tiny priors had not been shipped (whatever the checkout holds)."""
+    from posealign_jax.priors import _bundle
+
+    monkeypatch.setattr(_bundle, "SHIPPED", tmp_path / "no_weights")
+
+
+def _bad_cases(files, tmp_path):
+    garbage = tmp_path / "garbage.obj"
+    garbage.write_text("this is not a mesh\n")
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(files["bundle"], corrupt)
+    (corrupt / "unet" / "config.json").write_text("{}")
+    (tmp_path / "empty").mkdir()
+    mesh, bundle = str(files["mesh"]), str(files["bundle"])
+    return {
+        "missing mesh": (["--mesh", str(tmp_path / "nope.obj"), "--model", bundle], "file not found"),
+        "unreadable mesh": (["--mesh", str(garbage), "--model", bundle], "garbage.obj"),
+        "empty prompt": (["--mesh", mesh, "--model", bundle, "--prompt", " "], "prompt 1 is empty"),
+        "unknown species": (["--mesh", mesh, "--model", bundle, "--prompt", "a zebra"], "giraffe, pig, dachshund, horse, elephant, teddy bear"),
+        "weights folder without weights": (["--mesh", mesh, "--model", str(tmp_path / "empty"), "--clip", bundle], "--model"),
+        "corrupted bundle": (["--mesh", mesh, "--model", str(corrupt)], "unet/config.json"),
+        "bad CLIP folder": (["--mesh", mesh, "--model", bundle, "--clip", str(tmp_path / "empty")], "--clip"),
+        "tiny priors absent": (["--mesh", mesh], "have not been trained/shipped yet"),
+        "too many devices": (["--mesh", mesh, "--model", bundle, "--devices", "64"], "device"),
+        "zero views": (["--mesh", mesh, "--model", bundle, "--views", "0"], "--views"),
+        "preset without Stage I": (["--mesh", mesh, "--model", bundle, "--preset", "meshup", "--stage1-steps", "3"], "no Stage I"),
+        "unknown preset": (["--preset", "nope"], "invalid choice"),
+    }
+
+
+@pytest.mark.parametrize("case", ["missing mesh", "unreadable mesh", "empty prompt", "unknown species", "weights folder without weights",
+                                  "corrupted bundle", "bad CLIP folder", "tiny priors absent", "too many devices", "zero views",
+                                  "preset without Stage I", "unknown preset"])
+def test_bad_input_is_one_line_and_exit_2(case, files, tmp_path, capsys, no_shipped_tiny):
+    argv, expected = _bad_cases(files, tmp_path)[case]
+    out = tmp_path / "out"
+    assert main([*argv, "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert expected in one_error_line(err)
+    assert all(line.startswith(("run: error:", "run: warning:")) for line in err.splitlines()), err
+    assert not out.exists()  # nothing written on bad input
+
+
+def test_help_names_every_option_and_its_default(capsys):
+    assert main(["--help"]) == 0
+    text = capsys.readouterr().out
+    for flag in ("--mesh", "--prompt", "--out", "--preset", "--model", "--clip", "--stage1-steps", "--stage2-steps", "--views",
+                 "--resolution", "--seed", "--resume", "--overwrite", "--up", "--devices"):
+        assert flag in text, flag
+    assert "--stop-after" not in text and "(default: runs/default)" in text and "the paper's 800" in text
+
+
+def test_slugs_are_distinct_folder_names():
+    assert run.prompt_slugs(["a giraffe", "A giraffe!", "checkpoints", "???"]) == ["a_giraffe", "a_giraffe_2", "checkpoints_prompt", "prompt"]
