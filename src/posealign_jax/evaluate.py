@@ -305,25 +305,25 @@ def _parser() -> argparse.ArgumentParser:
         epilog="Give either --source with one --mesh per --prompt, or --run DIR (a folder written by "
         "python -m posealign_jax.run: its config.json, source.obj and <prompt>/mesh.obj). Errors: one line, exit status 2.",
     )
-    p.add_argument("--source", type=Path, help="the source mesh (OBJ, PLY, OFF, STL, GLB)")
-    p.add_argument("--mesh", "--deformed", dest="meshes", action="append", type=Path, default=[],
+    p.add_argument("--source", type=Path, metavar="PATH", help="the source mesh (OBJ, PLY, OFF, STL, GLB)")
+    p.add_argument("--mesh", "--deformed", dest="meshes", action="append", type=Path, default=[], metavar="PATH",
                    help="a deformed mesh with the source's faces (e.g. a run's mesh.obj); repeatable, one per --prompt")
-    p.add_argument("--prompt", dest="prompts", action="append", default=[], help="the prompt of the matching --mesh; repeatable")
-    p.add_argument("--run", type=Path, help="a run folder of python -m posealign_jax.run (instead of --source/--mesh/--prompt)")
-    p.add_argument("--clip", default=None,
+    p.add_argument("--prompt", dest="prompts", action="append", default=[], metavar="TEXT", help="the prompt of the matching --mesh; repeatable")
+    p.add_argument("--run", type=Path, metavar="DIR", help="a run folder of python -m posealign_jax.run (instead of --source/--mesh/--prompt)")
+    p.add_argument("--clip", default=None, metavar="tiny|DIR|none",
                    help="CLIP for the CLIP score: 'tiny' (the shipped tiny priors' CLIP), a tiny bundle folder, a transformers "
                    "CLIP snapshot folder, or 'none' (default: the run's CLIP with --run, else 'tiny'; skipped with a note "
                    "when the default tiny priors are absent)")
-    p.add_argument("--evaluator", default=None,
+    p.add_argument("--evaluator", default=None, metavar="tiny|DIR|none",
                    help="species/pose evaluator: 'tiny', a tiny bundle folder, or 'none' (default: the run's tiny bundle with "
                    "--run, else 'tiny' when the shipped tiny priors exist)")
-    p.add_argument("--views", type=int, default=CLIP_SCORE_VIEWS, help=f"CLIP-score azimuths (default {CLIP_SCORE_VIEWS})")
-    p.add_argument("--evaluator-views", type=int, default=EVALUATOR_VIEWS,
+    p.add_argument("--views", type=int, default=CLIP_SCORE_VIEWS, metavar="N", help=f"CLIP-score azimuths (default {CLIP_SCORE_VIEWS})")
+    p.add_argument("--evaluator-views", type=int, default=EVALUATOR_VIEWS, metavar="N",
                    help=f"random views judged by the evaluator (default {EVALUATOR_VIEWS})")
-    p.add_argument("--up", default=None, help="the files' up axis (x, y, z, -x, -y, -z), re-oriented to +y (default: y; "
+    p.add_argument("--up", default=None, metavar="AXIS", help="the files' up axis (x, y, z, -x, -y, -z), re-oriented to +y (default: y; "
                    "with --run: the run's)")
     p.add_argument("--seed", type=int, default=0, help="seed of the evaluator's cameras (default 0)")
-    p.add_argument("--json", type=Path, default=None, help="also write the results as JSON to this file (default: none)")
+    p.add_argument("--json", type=Path, default=None, metavar="PATH", help="also write the results as JSON to this file (default: none)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     return p
 

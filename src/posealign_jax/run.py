@@ -532,6 +532,10 @@ def execute(args: argparse.Namespace, *, systems: dict | None = None) -> Summary
         need_clip and (args.clip == "tiny" or bundle_root(args.clip) is not None))
     check_prompts(prompts, tiny=tiny_used)
     devices = _devices(args.devices)
+    uses_shipped = (need_diffusion and args.model == "tiny") or (
+        need_clip and args.clip == "tiny" and (args.model == "tiny" or bundle_root(args.model) is None))
+    if uses_shipped and not (bundle_root("tiny") / "MANIFEST.json").is_file():
+        load_tiny("tiny", what="--model" if args.model == "tiny" else "--clip", prog="run")  # raises the loader's message, early
     mesh, mesh_desc = load_source(args.mesh, args.up)
     models = load_models(args.model, args.clip, need_diffusion=need_diffusion, need_clip=need_clip)
     recommended = dict(models.tiny.recommended) if models.tiny is not None else {}
