@@ -3,7 +3,7 @@
 Examples::
 
     python -m posealign_jax.evaluate --source cow.obj --mesh runs/cow/a_giraffe/mesh.obj --prompt "a giraffe"
-    python -m posealign_jax.evaluate --run runs/default --json runs/default/evaluation.json
+    python -m posealign_jax.evaluate --run runs/default --json runs/default_evaluation.json
 
 Metrics of each deformed mesh (paper Tables 1-3, in the source's normalised frame):
 
