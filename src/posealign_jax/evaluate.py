@@ -14,7 +14,8 @@ Metrics of each deformed mesh (paper Tables 1-3, in the source's normalised fram
   ``volume_ratio`` = signed volume of the deformed mesh / that of the source.
 * In the tiny world (an evaluator is given): ``species_accuracy`` — fraction of ``evaluator_views`` random views
   (the pipeline's camera distribution) that the evaluator classifies as the prompt's species; ``pose_kept`` —
-  fraction of those views whose predicted pose equals the source's pose voted over the same views.
+  fraction of those views whose predicted pose equals the source's pose voted over the same views;
+  ``source_species_accuracy`` — the species accuracy of the undeformed source for the same prompt (the baseline).
 * **LPIPS is not implemented**: it needs AlexNet/VGG weights, and none are shipped or downloadable here.
 
 The library functions (:func:`compute_metrics` and the single metrics) are what ``python -m posealign_jax.run``
@@ -165,12 +166,13 @@ def evaluator_metrics(evaluator, source_images: Float[np.ndarray, "N r r 3"], im
     from .priors._evaluator import classify, vote
 
     c = evaluator.config
-    _, lp0 = classify(evaluator, source_images)
+    ls0, lp0 = classify(evaluator, source_images)
     ls1, lp1 = classify(evaluator, images)
     src_pose = int(vote(lp0))
     return {
         "species": species,
         "species_accuracy": float(np.mean(ls1.argmax(-1) == c.species.index(species))),
+        "source_species_accuracy": float(np.mean(ls0.argmax(-1) == c.species.index(species))),
         "voted_species": c.species[int(vote(ls1))],
         "source_pose": c.poses[src_pose],
         "pose_kept": float(np.mean(lp1.argmax(-1) == src_pose)),
