@@ -1,0 +1,164 @@
+"""The experiment that matters: the default job under PoseAlign, its ablations and the baselines, several seeds.
+
+Runs ``python -m posealign_jax.run`` (in-process) on the embedded default source (a sitting teddy bear) and its three
+prompts under each preset and seed, then writes the table of RESULTS.md's "## Presets on the default job": per preset
+the evaluator's species accuracy for the prompt's species (single views) and pose-kept rate (views whose pose is the
+source's voted pose), next to the geometry that tells a real gain from a collapse (volume relative to the source,
+mean aspect ratio, self-intersection ratio, Gaussian-curvature similarity) and the tiny CLIP's score. Every number
+is a mean over prompts and seeds (± the standard deviation over seeds of the per-seed means). A run whose volume
+fell below 50 % of the source's or whose self-intersections exceed 10 % of the faces is counted as collapsed.
+
+Resumable: a finished run folder (all its prompts' metrics.json) is read, not rerun; a partial one is resumed.
+
+    .venv/bin/python experiments/compare_presets.py --seeds 0,1          # ≈ 10 runs of the default job
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from posealign_jax import run as run_cli
+
+PRESETS = ("posealign", "no_sharing", "meshup", "textdeformer", "no_stage1")
+SECTION = "## Presets on the default job"
+COLLAPSE_VOLUME, COLLAPSE_SELF_INTERSECTION = 0.5, 0.10
+COLUMNS = (
+    ("species_accuracy", "species acc."),
+    ("pose_kept", "pose kept"),
+    ("volume_ratio", "volume / source"),
+    ("mean_aspect_ratio", "mean aspect ratio"),
+    ("self_intersection_ratio", "self-intersection"),
+    ("gaussian_curvature_similarity", "curvature sim."),
+    ("clip_score", "CLIP score"),
+)
+
+
+#: the source mesh's value of a column (None: not defined for the source, shown as its identity value or "—")
+SOURCE_COLUMNS = {
+    "species_accuracy": "source_species_accuracy",
+    "mean_aspect_ratio": "source_mean_aspect_ratio",
+    "self_intersection_ratio": "source_self_intersection_ratio",
+    "clip_score": "clip_score_source",
+}
+SOURCE_IDENTITY = {"volume_ratio": "1", "gaussian_curvature_similarity": "1", "pose_kept": "—"}
+
+
+def _finished(folder: Path) -> list[dict] | None:
+    cfg = folder / run_cli.CONFIG
+    if not cfg.is_file():
+        return None
+    doc = json.loads(cfg.read_text())
+    prompts = doc.get("prompts") or []
+    out = []
+    for slug in run_cli.prompt_slugs(prompts):
+        m = folder / slug / "metrics.json"
+        if not m.is_file():
+            return None
+        out.append(json.loads(m.read_text()))
+    return out or None
+
+
+def run_one(folder: Path, preset: str, seed: int, extra: list[str]) -> list[dict]:
+    """The per-prompt metrics of one run (running or resuming it when needed)."""
+    done = _finished(folder)
+    if done is not None:
+        return done
+    argv = ["--preset", preset, "--seed", str(seed), "--out", str(folder), "--quiet", *extra]
+    if (folder / run_cli.CONFIG).is_file():
+        argv.append("--resume")
+    code = run_cli.main(argv)
+    done = _finished(folder)
+    if done is None:
+        raise SystemExit(f"{folder}: the run exited with {code} and left no complete metrics")
+    return done
+
+
+def _metric(m: dict, key: str):
+    """A metric of a prompt's metrics.json (flat or nested under 'metrics')."""
+    for d in (m, m.get("metrics", {}) or {}):
+        if isinstance(d, dict) and d.get(key) is not None:
+            return float(d[key])
+    return None
+
+
+def summarise(rows: dict[str, dict[int, list[dict]]]) -> dict[str, dict]:
+    """Per preset: mean over prompts and seeds, std over seeds of per-seed means, collapse counts."""
+    out = {}
+    for preset, by_seed in rows.items():
+        s: dict[str, dict] = {}
+        for key in [k for k, _ in COLUMNS] + list(SOURCE_COLUMNS.values()):
+            per_seed = []
+            for ms in by_seed.values():
+                vals = [v for v in (_metric(m, key) for m in ms) if v is not None]
+                if vals:
+                    per_seed.append(float(np.mean(vals)))
+            s[key] = (float(np.mean(per_seed)), float(np.std(per_seed))) if per_seed else None
+        collapsed = total = 0
+        for ms in by_seed.values():
+            for m in ms:
+                total += 1
+                vol, si = _metric(m, "volume_ratio"), _metric(m, "self_intersection_ratio")
+                collapsed += int((vol is not None and vol < COLLAPSE_VOLUME) or (si is not None and si > COLLAPSE_SELF_INTERSECTION))
+        s["collapsed"] = (collapsed, total)
+        s["seeds"] = sorted(by_seed)
+        out[preset] = s
+    return out
+
+
+def table(summary: dict[str, dict], *, command: str, notes: list[str]) -> str:
+    fmt = lambda v: "—" if v is None else f"{v[0]:.3f} ± {v[1]:.3f}"  # noqa: E731
+    lines = [SECTION, "", f"`{command}`", "",
+             "| preset | " + " | ".join(name for _, name in COLUMNS) + " | collapsed |",
+             "|---|" + "---:|" * (len(COLUMNS) + 1)]
+    first = next(iter(summary.values()))
+    cells = []
+    for k, _ in COLUMNS:
+        if k in SOURCE_COLUMNS:
+            v = first.get(SOURCE_COLUMNS[k])
+            cells.append("—" if v is None else f"{v[0]:.3f}")
+        else:
+            cells.append(SOURCE_IDENTITY[k])
+    lines.append("| (source mesh) | " + " | ".join(cells) + " | — |")
+    for preset, s in summary.items():
+        c, n = s["collapsed"]
+        lines.append(f"| {preset} | " + " | ".join(fmt(s[k]) for k, _ in COLUMNS) + f" | {c}/{n} |")
+    lines += ["", *notes, ""]
+    return "\n".join(lines)
+
+
+def write_section(path: Path, section: str) -> None:
+    text = path.read_text(encoding="utf-8") if path.exists() else "# Experiment results\n"
+    pattern = re.compile(rf"^{re.escape(SECTION)}\n.*?(?=^## |\Z)", re.S | re.M)
+    text = pattern.sub(lambda _: section + "\n", text) if pattern.search(text) else text.rstrip("\n") + "\n\n" + section + "\n"
+    path.write_text(text, encoding="utf-8")
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=Path("experiments/_work/compare"))
+    p.add_argument("--presets", default=",".join(PRESETS))
+    p.add_argument("--seeds", default="0,1")
+    p.add_argument("--results", type=Path, default=Path("experiments/RESULTS.md"))
+    p.add_argument("--note", action="append", default=[], help="a line added under the table")
+    ns, extra = p.parse_known_args(argv)
+    presets = [s for s in ns.presets.split(",") if s]
+    seeds = [int(s) for s in ns.seeds.split(",") if s]
+    rows: dict[str, dict[int, list[dict]]] = {}
+    for preset in presets:
+        for seed in seeds:
+            rows.setdefault(preset, {})[seed] = run_one(ns.out / f"{preset}_s{seed}", preset, seed, extra)
+            (ns.out / "summary.json").write_text(json.dumps(summarise(rows), indent=1))
+    summary = summarise(rows)
+    command = " ".join(["python", "experiments/compare_presets.py", *(argv if argv is not None else sys.argv[1:])])
+    write_section(ns.results, table(summary, command=command, notes=ns.note))
+    print(table(summary, command=command, notes=ns.note))
+
+
+if __name__ == "__main__":
+    main()
