@@ -56,7 +56,8 @@ def _finished(folder: Path) -> list[dict] | None:
     doc = json.loads(cfg.read_text())
     prompts = doc.get("prompts") or []
     out = []
-    for slug in run_cli.prompt_slugs(prompts):
+    for slug in [q["slug"] if isinstance(q, dict) else s for q, s in zip(prompts, run_cli.prompt_slugs(
+            [q["text"] if isinstance(q, dict) else q for q in prompts]))]:
         m = folder / slug / "metrics.json"
         if not m.is_file():
             return None
@@ -155,7 +156,11 @@ def main(argv=None) -> None:
             rows.setdefault(preset, {})[seed] = run_one(ns.out / f"{preset}_s{seed}", preset, seed, extra)
             (ns.out / "summary.json").write_text(json.dumps(summarise(rows), indent=1))
     summary = summarise(rows)
-    command = " ".join(["python", "experiments/compare_presets.py", *(argv if argv is not None else sys.argv[1:])])
+    args = list(argv if argv is not None else sys.argv[1:])
+    for i in range(len(args) - 1, -1, -1):  # the notes go under the table, not into the command line
+        if args[i] == "--note":
+            del args[i : i + 2]
+    command = " ".join(["python", "experiments/compare_presets.py", *args])
     write_section(ns.results, table(summary, command=command, notes=ns.note))
     print(table(summary, command=command, notes=ns.note))
 
