@@ -300,18 +300,13 @@ def ship(config: EvalPriorsConfig, m: dict[str, Any], *, command: str) -> Path:
     # the smoke metrics of the weights as loaded back through the shipped path (priors.load), recorded in the MANIFEST
     import warnings
 
-    from ._bundle import MANIFEST, load
+    from ._bundle import MANIFEST, load, sha256
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         tiny = load(root)
     manifest = json.loads((root / MANIFEST).read_text())
-    manifest["smoke_metrics"] = {"file": str(config.smoke), "sha256": _sha(config.smoke), **smoke_metrics(tiny, smoke)}
+    manifest["smoke_metrics"] = {"file": str(config.smoke), "sha256": sha256(Path(config.smoke)), **smoke_metrics(tiny, smoke)}
     write_json(root / MANIFEST, manifest)
     return root
 
-
-def _sha(path) -> str:
-    import hashlib
-
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
