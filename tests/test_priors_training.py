@@ -274,3 +274,22 @@ def test_contrastive_loss_is_clips_with_distinct_labels():
     a = tc.contrastive_loss(img, txt, jnp.log(10.0), labels)
     b = tc.contrastive_loss(img, txt[jnp.array([1, 0, 2, 4, 3])], jnp.log(10.0), labels)
     np.testing.assert_allclose(float(a), float(b), rtol=1e-5)
+
+
+def test_warm_start_takes_the_parameters_of_another_run(tmp_path):
+    from posealign_jax.priors._training import adamw, train_loop, warm_start_params
+
+    opt = adamw(learning_rate=0.1, steps=3, warmup=1, weight_decay=0.0)
+    loss = lambda p, b, k: (jnp.sum((p["w"] - b["target"]) ** 2), {})  # noqa: E731
+    step = jax.jit(make_train_step(loss, opt))
+    start = init_state({"w": jnp.zeros(3)}, opt, key=jax.random.PRNGKey(0))
+    trained, _ = train_loop(step, start, lambda i: {"target": np.ones(3, np.float32)}, steps=3, out_dir=tmp_path / "a",
+                            fingerprint={"run": "a"}, progress=False)
+    assert float(jnp.abs(trained.params["w"]).min()) > 0  # it moved
+    got = warm_start_params(tmp_path / "a", start)
+    np.testing.assert_array_equal(np.asarray(got["w"]), np.asarray(trained.params["w"]))
+    other = init_state({"w": jnp.zeros(4)}, opt, key=jax.random.PRNGKey(0))
+    with pytest.raises(ValueError, match=r"\['w'\].*shape"):
+        warm_start_params(tmp_path / "a", other)
+    with pytest.raises(ValueError, match="no checkpoint"):
+        warm_start_params(tmp_path / "missing", start)

@@ -21,7 +21,7 @@ from .._types import Array, Float
 from ..models import CLIP, CLIPConfig, CLIPTextConfig, CLIPVisionConfig, clip_from_config, save_clip
 from . import world
 from ._cli import write_json
-from ._training import adamw, augment, batch_indices, init_state, make_train_step, train_loop
+from ._training import adamw, augment, batch_indices, init_state, make_train_step, train_loop, warm_start_params
 from ._vocab import build_clip_tokenizer
 
 
@@ -34,6 +34,8 @@ class ClipTrainConfig:
       width, layers, heads, patch_size, projection_dim, max_length: the towers (both of width ``width``).
       steps, batch_size, learning_rate, warmup, weight_decay: AdamW with warm-up and cosine decay.
       seed: initialisation, batch order, augmentation.
+      init_from: optional run folder of an earlier tiny-CLIP run with the same architecture whose checkpoint's
+        parameters replace the random initialisation (warm start; optimiser, schedule and batch order afresh).
     """
 
     data: str = "experiments/_work/data/prior_random"
@@ -53,6 +55,7 @@ class ClipTrainConfig:
     seed: int = 101
     checkpoint_every: int = 250
     log_every: int = 10
+    init_from: str = ""
 
 
 def tiny_clip_config(config: ClipTrainConfig, *, resolution: int, vocab_size: int, bos: int, eos: int) -> CLIPConfig:
@@ -156,6 +159,8 @@ def run(config: ClipTrainConfig, out_dir: str | os.PathLike, *, resume: bool = F
         return {"images": images[idx], "ids": uniq_ids[cap_index[idx]], "species": train["species"][idx].astype(np.int32)}
 
     state = init_state(clip.params, optimizer, key=k_loop)
+    if config.init_from:
+        state = state._replace(params=warm_start_params(config.init_from, state))
     state, history = train_loop(step, state, batch_fn, steps=config.steps, out_dir=out, fingerprint=config,
                                 checkpoint_every=config.checkpoint_every, log_every=config.log_every, resume=resume,
                                 stop_after=stop_after, desc="tiny CLIP", progress=progress)

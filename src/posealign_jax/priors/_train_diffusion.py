@@ -29,7 +29,7 @@ from ..guidance import NoiseSchedule, schedule_from_config
 from ..models import T5Config, T5Encoder, UNet, UNetConfig, save_t5, save_unet, t5_from_config, unet_from_config
 from ..models._t5 import T5EncoderModule
 from ._cli import write_json
-from ._training import adamw, batch_indices, init_state, make_train_step, train_loop
+from ._training import adamw, batch_indices, init_state, make_train_step, train_loop, warm_start_params
 from ._vocab import build_t5_tokenizer
 
 DIFFUSERS_VERSION = "0.43.0"
@@ -46,6 +46,9 @@ class DiffusionTrainConfig:
       num_train_timesteps, beta_schedule: the noise schedule. caption_dropout: P(caption → "").
       steps, batch_size, learning_rate, warmup, weight_decay: AdamW with warm-up and cosine decay.
       seed: initialisation, batch order, noise, timesteps and dropout.
+      init_from: optional run folder of an earlier tiny-IF run with the same architecture: its checkpoint's
+        parameters replace the random initialisation (warm start; the optimiser, schedule and batch order
+        start afresh). Part of the fingerprint, so a resume needs the same value.
     """
 
     data: str = "experiments/_work/data/prior_white"
@@ -69,6 +72,7 @@ class DiffusionTrainConfig:
     seed: int = 2024
     checkpoint_every: int = 250
     log_every: int = 10
+    init_from: str = ""
 
 
 def unet_config(config: DiffusionTrainConfig, *, resolution: int) -> UNetConfig:
@@ -221,6 +225,8 @@ def run(config: DiffusionTrainConfig, out_dir: str | os.PathLike, *, resume: boo
         return {"images": images[idx], "ids": uniq_ids[cap_index[idx]], "mask": uniq_mask[cap_index[idx]]}
 
     state = init_state(params, optimizer, key=k_loop)
+    if config.init_from:
+        state = state._replace(params=warm_start_params(config.init_from, state))
     state, history = train_loop(step, state, batch_fn, steps=config.steps, out_dir=out, fingerprint=config,
                                 checkpoint_every=config.checkpoint_every, log_every=config.log_every, resume=resume,
                                 stop_after=stop_after, desc="tiny IF", progress=progress)

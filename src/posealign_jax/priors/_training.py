@@ -97,6 +97,16 @@ def load_checkpoint(folder: str | os.PathLike, like: TrainState) -> tuple[TrainS
     return state, meta
 
 
+def warm_start_params(run_dir: str | os.PathLike, like: TrainState) -> Any:
+    """The parameters stored in ``run_dir/checkpoint``, shaped like ``like.params`` (its optimiser state is ignored).
+
+    Raises:
+      ValueError: no checkpoint there, or one of another architecture (names the first mismatched array).
+    """
+    state, _ = load_checkpoint(Path(run_dir) / CHECKPOINT, like)
+    return state.params
+
+
 def train_loop(
     step_fn: Callable[[TrainState, dict], tuple[TrainState, dict]],
     state: TrainState,
