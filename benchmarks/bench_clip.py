@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_clip.py [--config b32|tiny] [--batch 8] [--repeats 7]
 
-Both run in this process with the same thread count (torch.set_num_threads(os.cpu_count()); XLA:CPU uses its
+Both run in this process with the same thread count (torch.set_num_threads(<cores this process may use>); XLA:CPU uses its
 default pool of one thread per core). Correctness is checked first (relative error of the embeddings), compile
 time is reported separately, then the two are timed interleaved and the medians compared.
 """
@@ -49,7 +49,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7)
     args = parser.parse_args()
 
-    threads = os.cpu_count() or 1
+    threads = len(os.sched_getaffinity(0))  # the cores this process may use (taskset), not the machine's
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     hf_config = transformers.CLIPConfig(**CONFIGS[args.config])

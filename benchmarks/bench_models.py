@@ -9,7 +9,7 @@ U-Net and times, on the same inputs:
 - our two-branch forward (target + reference with shared attention in every attention layer) vs our single one.
 
 Correctness first: the parity of our output with diffusers' is printed with the times. Medians of interleaved
-runs after a warm-up; torch uses ``torch.set_num_threads(os.cpu_count())``, XLA:CPU its default one-thread-per-core
+runs after a warm-up; torch uses ``torch.set_num_threads(<cores this process may use>)``, XLA:CPU its default one-thread-per-core
 pool. Prints a markdown table and the two target ratios (ours/diffusers ≤ 1.0, shared/single ≤ 2.2).
 
     .venv/bin/python benchmarks/bench_models.py                    # configs "prior32" and "prior64"
@@ -135,7 +135,7 @@ def main() -> None:
     parser.add_argument("--config", choices=sorted(CONFIGS), action="append", help="repeatable; default prior32, prior64")
     parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    threads = os.cpu_count()
+    threads = len(os.sched_getaffinity(0))  # the cores this process may use (taskset), not the machine's
     torch.set_num_threads(threads)
     print(f"# jax {jax.__version__} ({jax.devices()[0].platform}), torch {torch.__version__} ({threads} threads)")
     try:

@@ -9,7 +9,13 @@ times each part alone, vmapped over the same prompts as the full step:
   optimiser  — the Adam update.
 The parts do not add up exactly to the step (fusion, the host callback's overhead, the loss glue).
 
+``--default-job`` replaces the icosphere and the random models by what ``python -m posealign_jax.run`` uses with no
+arguments: the default source creature, the shipped tiny priors (``priors.load("tiny")``), the prompts "a giraffe"
+(1 prompt) and "a giraffe", "a horse", "a pig" (3 prompts), embedded by the real text encoders, and the bundle's
+recommended Stage II guidance scale.
+
     .venv/bin/python benchmarks/bench_pipeline.py [--subdivisions 3] [--views 4] [--resolution 32] [--repeats 3]
+    .venv/bin/python benchmarks/bench_pipeline.py --default-job --repeats 5
 """
 
 from __future__ import annotations
@@ -71,36 +77,61 @@ def main():
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--resolution", type=int, default=32, help="render size of both stages (the tiny priors' size)")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--default-job", action="store_true",
+                    help="the default job: default creature, shipped tiny priors, real prompts (ignores --subdivisions)")
     args = ap.parse_args()
 
-    ico = trimesh.creation.icosphere(args.subdivisions)
-    mesh = mesh_from_arrays(ico.vertices * [1.0, 0.8, 0.6], ico.faces)
+    R = args.resolution
+    stage2_extra = {}
+    if args.default_job:
+        import warnings
+
+        from posealign_jax import priors as tiny_priors
+        from posealign_jax.run import DEFAULT_PROMPTS, load_source
+
+        mesh = load_source(None, None)[0]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the trial bundle's warning; the timing does not depend on it
+            bundle = tiny_priors.load("tiny")
+        rec = bundle.manifest.get("recommended", {})
+        R = int(rec.get("resolution", R))
+        stage2_extra = {"guidance_scale": float(rec["guidance_scale"])} if "guidance_scale" in rec else {}
+        priors = bundle.as_priors()
+        unet, clip, schedule = priors.unet, priors.clip, priors.schedule
+    else:
+        ico = trimesh.creation.icosphere(args.subdivisions)
+        mesh = mesh_from_arrays(ico.vertices * [1.0, 0.8, 0.6], ico.faces)
+        unet = unet_from_config({**UNET, "sample_size": R}, key=jax.random.PRNGKey(0))
+        clip = clip_from_config(clip_config(R), key=jax.random.PRNGKey(1))
+        schedule = schedule_from_config({"beta_schedule": "squaredcos_cap_v2", "variance_type": "learned_range"})
+        priors = pl.Priors(unet=unet, schedule=schedule, clip=clip)
     system = poisson_system(mesh.vertices, mesh.faces)
     F = jnp.asarray(mesh.faces, jnp.int32)
     V0 = jnp.asarray(mesh.vertices, jnp.float32)
-    R = args.resolution
-    unet = unet_from_config({**UNET, "sample_size": R}, key=jax.random.PRNGKey(0))
-    clip = clip_from_config(clip_config(R), key=jax.random.PRNGKey(1))
-    schedule = schedule_from_config({"beta_schedule": "squaredcos_cap_v2", "variance_type": "learned_range"})
-    priors = pl.Priors(unet=unet, schedule=schedule, clip=clip)
     rng = np.random.default_rng(0)
     n_params = sum(int(np.prod(a.shape)) for a in jax.tree_util.tree_leaves(unet.params))
-    print(f"# machine: {os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}; jax {jax.__version__} {jax.default_backend()}")
+    cores = len(os.sched_getaffinity(0))
+    print(f"# machine: {os.cpu_count()} CPUs ({cores} usable by this process), load average {os.getloadavg()[0]:.1f}; "
+          f"jax {jax.__version__} {jax.default_backend()}")
+    print(f"# {'default job, shipped tiny priors' if args.default_job else 'icosphere, random tiny models'}")
     print(f"# mesh {mesh.n_vertices} V / {mesh.n_faces} F; {args.views} views at {R}²; U-Net {n_params / 1e6:.2f} M params")
     print("| stage | prompts | step ms | compile s | render ms | model ms | solve ms | optimiser ms | step ×(3 vs 1) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, config in (
         ("I (δ + CLIP)", pl.Stage1Config(steps=1_000_000, views=args.views)),
-        ("II (J + pose-aligned SDS)", pl.Stage2Config(steps=1_000_000, views=args.views)),
+        ("II (J + pose-aligned SDS)", pl.Stage2Config(steps=1_000_000, views=args.views, **stage2_extra)),
     ):
         base_step = None
         for P in (1, 3):
-            text = rng.normal(size=(P, 32)).astype(np.float32)
-            states = jnp.asarray(rng.normal(size=(P, TEXT_LEN, 32)), jnp.float32)
-            emb = pl.PromptEmbeddings(
-                texts=tuple(f"p{i}" for i in range(P)), clip_text=jnp.asarray(text), clip_base=jnp.zeros_like(jnp.asarray(text)),
-                cond=states, reference=states, uncond=jnp.zeros_like(states),
-            )
+            if args.default_job:
+                emb = pl.embed_prompts(priors, DEFAULT_PROMPTS[:P], config=pl.RunConfig())  # both stages' embeddings
+            else:
+                text = rng.normal(size=(P, 32)).astype(np.float32)
+                states = jnp.asarray(rng.normal(size=(P, TEXT_LEN, 32)), jnp.float32)
+                emb = pl.PromptEmbeddings(
+                    texts=tuple(f"p{i}" for i in range(P)), clip_text=jnp.asarray(text),
+                    clip_base=jnp.zeros_like(jnp.asarray(text)), cond=states, reference=states, uncond=jnp.zeros_like(states),
+                )
             state, local, system_, V0_32, F_, V_init = _stage._setup(
                 mesh, emb, config=config, key=jax.random.PRNGKey(2), init_vertices=None, system=system
             )

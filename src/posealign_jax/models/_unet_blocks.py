@@ -53,8 +53,40 @@ def timestep_embedding(
     return emb
 
 
-def _group_norm(groups: int, eps: float, name: str) -> nn.GroupNorm:
-    return nn.GroupNorm(num_groups=groups, epsilon=eps, use_fast_variance=False, name=name)
+class GroupNorm(nn.Module):
+    """torch's ``GroupNorm`` over the last (channel) axis of (B, ..., C): two-pass statistics in float32.
+
+    Parameters ``scale`` and ``bias`` (C,), as ``flax.linen.GroupNorm`` names them. The per-group sums are taken
+    as a sum over positions followed by a (C, G) one-hot matmul at full precision: on XLA:CPU this is 4–8× faster
+    than reducing over a reshaped (…, G, C/G) layout (``benchmarks/RESULTS.md``, "Models: U-Net").
+    """
+
+    num_groups: int
+    epsilon: float = 1e-5
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "B *N C"]) -> Float[Array, "B *N C"]:
+        c = x.shape[-1]
+        if c % self.num_groups:
+            raise ValueError(f"GroupNorm: {c} channels are not divisible into {self.num_groups} groups")
+        scale = self.param("scale", nn.initializers.ones, (c,), jnp.float32)
+        bias = self.param("bias", nn.initializers.zeros, (c,), jnp.float32)
+        dtype = x.dtype
+        y = x.reshape(x.shape[0], -1, c).astype(jnp.promote_types(dtype, jnp.float32))
+        onehot = jnp.asarray(np.arange(c)[:, None] // (c // self.num_groups) == np.arange(self.num_groups)[None, :],
+                             y.dtype)
+        count = y.shape[1] * (c // self.num_groups)
+        hi = jax.lax.Precision.HIGHEST
+        mean = jnp.matmul(jnp.sum(y, axis=1), onehot, precision=hi) / count  # (B, G)
+        d = y - jnp.matmul(mean, onehot.T, precision=hi)[:, None, :]
+        var = jnp.matmul(jnp.sum(d * d, axis=1), onehot, precision=hi) / count
+        inv = jnp.matmul(jax.lax.rsqrt(var + self.epsilon), onehot.T, precision=hi)[:, None, :]  # (B, 1, C)
+        out = d * (inv * scale.astype(y.dtype)) + bias.astype(y.dtype)
+        return out.reshape(x.shape).astype(dtype)
+
+
+def _group_norm(groups: int, eps: float, name: str) -> GroupNorm:
+    return GroupNorm(num_groups=groups, epsilon=eps, name=name)
 
 
 def _conv(features: int, kernel: int, name: str) -> nn.Conv:
