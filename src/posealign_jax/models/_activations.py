@@ -7,7 +7,17 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
-__all__ = ["ACTIVATIONS", "activation"]
+__all__ = ["ACTIVATIONS", "activation", "gelu_erf"]
+
+
+def gelu_erf(x: jax.Array) -> jax.Array:
+    """torch's exact ``gelu``, ``x·(1 + erf(x/√2))/2``.
+
+    Written out with ``lax.erf`` because ``jax.nn.gelu(approximate=False)`` takes a slower erfc path: on XLA:CPU
+    this is ~3× faster (1.5 vs 4.7 ms on 2×64²×256 float32, max. difference to torch 1.4e-6).
+    """
+    half = jnp.asarray(0.5, x.dtype)
+    return half * x * (1 + jax.lax.erf(x * jnp.asarray(0.7071067811865476, x.dtype)))
 
 
 def _quick_gelu(x: jax.Array) -> jax.Array:
@@ -17,7 +27,7 @@ def _quick_gelu(x: jax.Array) -> jax.Array:
 
 ACTIVATIONS: dict[str, Callable[[jax.Array], jax.Array]] = {
     "quick_gelu": _quick_gelu,
-    "gelu": lambda x: jax.nn.gelu(x, approximate=False),
+    "gelu": gelu_erf,
     "gelu_new": lambda x: jax.nn.gelu(x, approximate=True),
     "gelu_pytorch_tanh": lambda x: jax.nn.gelu(x, approximate=True),
     "gelu_fast": lambda x: jax.nn.gelu(x, approximate=True),

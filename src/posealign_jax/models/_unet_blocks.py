@@ -17,6 +17,7 @@ import numpy as np
 
 from posealign_jax._types import Array, Float
 
+from ._activations import gelu_erf
 from ._attention import Sharing, added_kv_attention, shared_added_kv_attention
 from ._unet_config import UNetConfig
 
@@ -31,7 +32,7 @@ def _mish(x: Array) -> Array:
 _ACT: dict[str, Callable[[Array], Array]] = {
     "silu": jax.nn.silu,
     "swish": jax.nn.silu,
-    "gelu": lambda x: jax.nn.gelu(x, approximate=False),
+    "gelu": gelu_erf,
     "mish": _mish,
     "relu": jax.nn.relu,
 }
