@@ -31,7 +31,7 @@ from diffusers import UNet2DConditionModel
 from posealign_jax.models import Reference, Sharing, unet_from_state_dict
 
 
-def if_topology(width: int, *, text_dim: int = 64) -> dict:
+def if_topology(width: int, *, text_dim: int = 64, head_dim: int = 32, groups: int = 16) -> dict:
     """IF-I-XL's U-Net config with block widths ``width × (1, 2, 3, 4)`` and a ``text_dim``-wide text encoder."""
     return {
         "in_channels": 3,
@@ -41,8 +41,8 @@ def if_topology(width: int, *, text_dim: int = 64) -> dict:
         "down_block_types": ["ResnetDownsampleBlock2D"] + ["SimpleCrossAttnDownBlock2D"] * 3,
         "mid_block_type": "UNetMidBlock2DSimpleCrossAttn",
         "up_block_types": ["SimpleCrossAttnUpBlock2D"] * 3 + ["ResnetUpsampleBlock2D"],
-        "norm_num_groups": 16,
-        "attention_head_dim": 32,
+        "norm_num_groups": groups,
+        "attention_head_dim": head_dim,
         "cross_attention_dim": 4 * width,
         "encoder_hid_dim": text_dim,
         "encoder_hid_dim_type": "text_proj",
@@ -59,6 +59,9 @@ CONFIGS = {
     "prior32": (if_topology(32), 32, 8, 16),
     "prior64": (if_topology(32), 64, 4, 16),
     "wide64": (if_topology(64), 64, 2, 16),
+    # IF-I-XL's head size 64 and 32 groups at 192·(1,2,3,4) channels (IF-I-XL: 704·(1,2,3,4)), one image at 64²:
+    # how the shared/single ratio behaves when convolutions dominate, as they do in the real model.
+    "xl_narrow64": (if_topology(192, head_dim=64, groups=32), 64, 1, 16),
 }
 
 

@@ -8,11 +8,13 @@ memory for the fwd+bwd program, and the naive/binned ratios. The naive renderer 
 
     .venv/bin/python benchmarks/bench_render.py                 # 64² and 224², ~5k / ~20k / ~100k faces
     .venv/bin/python benchmarks/bench_render.py --res 64 --meshes 20k --repeats 3
+    .venv/bin/python benchmarks/bench_render.py --res 64 --meshes 20k --naive-limit 240   # one naive call, capped
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
@@ -82,6 +84,25 @@ def bench(V, F, cams, lights, res, renderer, settings, repeats):
     return compile_s, t_fwd, t_bwd, temp_bytes(jax.value_and_grad(loss), V)
 
 
+def naive_once(V, F, cams, lights, res, settings, *, limit: float) -> tuple[float, float, bool]:
+    """(compile s, seconds of one naive fwd+bwd call or the limit, finished?) — the call runs in a thread."""
+    import threading
+
+    wr = jax.random.normal(jax.random.PRNGKey(1), (cams.eye.shape[0], res, res, 3))
+
+    def loss(V):
+        return jnp.sum(R.render_all_faces(V, F, cams, resolution=res, lights=lights, settings=settings).rgb * wr)
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.value_and_grad(loss)).lower(V).compile()
+    compile_s = time.perf_counter() - t0
+    done = threading.Event()
+    threading.Thread(target=lambda: (jax.block_until_ready(compiled(V)), done.set()), daemon=True).start()
+    t0 = time.perf_counter()
+    finished = done.wait(limit)
+    return compile_s, (time.perf_counter() - t0) if finished else limit, finished
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--res", type=int, nargs="+", default=[64, 224])
@@ -89,6 +110,9 @@ def main(argv=None):
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--naive-max-pairs", type=float, default=1.5e9)
+    ap.add_argument("--naive-limit", type=float, default=None,
+                    help="time ONE naive fwd+bwd call (after compiling it) and give up after this many seconds, "
+                         "printing the lower bound (> limit) and the ratio's lower bound; skips the naive forward")
     args = ap.parse_args(argv)
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; {args.views} views; median of {args.repeats} after warm-up")
     cams, lights = R.sample_cameras(jax.random.PRNGKey(0), args.views)
@@ -106,7 +130,12 @@ def main(argv=None):
                 c, f, b, mem = bench(V, F, cams, lights, res, R.render, settings, args.repeats)
             row = f"{name:>6} {F.shape[0]:>7} {res:>4} | {'binned':>8} {c:>9.1f} {f:>8.3f} {b:>9.3f} {pairs / b / 1e6:>9.0f} {mem / 2**20:>8.0f} |"
             print(row + f"   (K={settings.faces_per_pixel}, pair_capacity={settings.pair_capacity})", flush=True)
-            if pairs <= args.naive_max_pairs:
+            if pairs <= args.naive_max_pairs and args.naive_limit is not None:
+                cn, bn, done = naive_once(V, F, cams, lights, res, settings, limit=args.naive_limit)
+                shown = f"{bn:.1f}" if done else f">{bn:.0f}"
+                print(f"{name:>6} {F.shape[0]:>7} {res:>4} | {'naive':>8} {cn:>9.1f} {'–':>8} {shown:>9} "
+                      f"{'':>9} {'':>8} | {'':>6} {('' if done else '>') + f'{bn / b:.0f}':>6}", flush=True)
+            elif pairs <= args.naive_max_pairs:
                 cn, fn_, bn, memn = bench(V, F, cams, lights, res, R.render_all_faces, settings, max(1, args.repeats // 3))
                 print(
                     f"{name:>6} {F.shape[0]:>7} {res:>4} | {'naive':>8} {cn:>9.1f} {fn_:>8.3f} {bn:>9.3f} {pairs / bn / 1e6:>9.0f} "
@@ -119,4 +148,6 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    code = main()
+    sys.stdout.flush()
+    os._exit(code)  # a naive call given up on (--naive-limit) may still be running in its thread
