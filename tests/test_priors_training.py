@@ -3,6 +3,7 @@ the scheduler config is diffusers', the DDIM sampler matches diffusers', the bun
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import warnings
 
@@ -53,9 +54,9 @@ def tokenizers():
     return build_clip_tokenizer(max_length=24), build_t5_tokenizer(max_length=32)
 
 
-def _one_step_lowers(loss_fn, params, batch):
-    """Loss at the step's own key before and after one Adam step (lr 1e-3) on a fixed batch."""
-    opt = optax.adam(1e-3)
+def _one_step_lowers(loss_fn, params, batch, *, lr=1e-3):
+    """Loss at the step's own key before and after one Adam step (``lr``) on a fixed batch."""
+    opt = optax.adam(lr)
     state = init_state(params, opt, key=jax.random.PRNGKey(3))
     _, sub = jax.random.split(state.key)
     before = float(loss_fn(params, batch, sub)[0])
@@ -82,7 +83,9 @@ def test_clip_step_lowers_loss(batch_data, tokenizers):
     clip = clip_from_config(arch, key=jax.random.PRNGKey(1))
     batch = {"images": jnp.asarray(batch_data["images"]), "ids": jnp.asarray(tok(list(batch_data["caption"]))),
              "species": jnp.asarray(batch_data["species"], jnp.int32)}
-    before, after = _one_step_lowers(lambda p, b, k: tc.clip_loss_fn(clip, p, b, k), clip.params, batch)
+    # Adam's first step moves every parameter by lr; at 1e-3 that overshoots this transformer (3.05 -> 3.04 here,
+    # and up on another machine), at 1e-4 it lowers the loss by ~0.4, far outside rounding
+    before, after = _one_step_lowers(lambda p, b, k: tc.clip_loss_fn(clip, p, b, k), clip.params, batch, lr=1e-4)
     assert after < before - 1e-4, (before, after)
 
 
@@ -293,3 +296,52 @@ def test_warm_start_takes_the_parameters_of_another_run(tmp_path):
         warm_start_params(tmp_path / "a", other)
     with pytest.raises(ValueError, match="no checkpoint"):
         warm_start_params(tmp_path / "missing", start)
+
+
+def test_train_bpe_by_hand():
+    from posealign_jax.models import CLIPTokenizer
+    from posealign_jax.priors._vocab import BOS, EOS, train_bpe
+
+    vocab, merges = train_bpe(["ab ab", "abc"])
+    # ("a", "b</w>") occurs twice; then ("a", "b") and ("b", "c</w>") tie once each and the smaller pair goes first
+    assert merges == (("a", "b</w>"), ("a", "b"), ("ab", "c</w>"))
+    assert len(vocab) == 512 + 3 + 2 and vocab["ab</w>"] == 512 and vocab["abc</w>"] == 514
+    assert (vocab[BOS], vocab[EOS]) == (515, 516)
+    tok = CLIPTokenizer(vocab=vocab, merges=merges, max_length=6, bos_token=BOS, eos_token=EOS, pad_token=EOS, unk_token=EOS)
+    np.testing.assert_array_equal(tok(["ABC  ab", "ba"]), [[515, 514, 512, 516, 516, 516],
+                                                         [515, vocab["b"], vocab["a</w>"], 516, 516, 516]])
+    assert train_bpe(["ab ab", "abc"], max_merges=1)[1] == merges[:1]
+
+
+def test_clip_tokenizer_is_the_same_in_every_process(tokenizers):
+    import subprocess
+    import sys
+
+    code = ("from posealign_jax.priors._vocab import build_clip_tokenizer as b; t = b(max_length=24); "
+            "print(t._digest, t(['a grey giraffe, a 3d rendering']).tolist())")
+    outs = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                           env={**__import__("os").environ, "PYTHONHASHSEED": seed}).stdout.strip() for seed in ("1", "2")}
+    assert len(outs) == 1, outs  # hash order (the ``tokenizers`` trainer's tie-break) changes nothing
+    assert outs.pop().split()[0] == tokenizers[0]._digest
+
+
+def test_clip_run_keeps_its_tokenizer_across_resume_and_warm_start(batch_data, tokenizers, tmp_path):
+    from posealign_jax.models import CLIPTokenizer
+
+    tok = tokenizers[0]
+    ids = dict(tok.vocab)  # another valid tokeniser: two word tokens swap ids
+    a, b = ids["giraffe</w>"], ids["pig</w>"]
+    ids["giraffe</w>"], ids["pig</w>"] = b, a
+    other = CLIPTokenizer(vocab=ids, merges=tok.merges, max_length=tok.max_length, bos_token=tok.bos_token,
+                          eos_token=tok.eos_token, pad_token=tok.pad_token, unk_token=tok.unk_token)
+    cfg = dataclasses.replace(TINY_CLIP, steps=2, checkpoint_every=1, max_length=tok.max_length)
+    tc.run(cfg, tmp_path / "a", data=batch_data, progress=False, stop_after=1)
+    assert _load_clip_tok(tmp_path / "a" / tc.TOKENIZER) == tok
+    other.save(tmp_path / "a" / tc.TOKENIZER)  # the ids the run started with must be the ids it resumes with
+    tc.run(cfg, tmp_path / "a", data=batch_data, progress=False, resume=True)
+    assert _load_clip_tok(tmp_path / "a" / "clip") == other
+    warm = dataclasses.replace(cfg, init_from=str(tmp_path / "a"))
+    tc.run(warm, tmp_path / "b", data=batch_data, progress=False)  # a warm start takes the source run's tokeniser
+    assert _load_clip_tok(tmp_path / "b" / "clip") == other
+    with pytest.raises(ValueError, match="no clip/ snapshot"):
+        tc.run(dataclasses.replace(cfg, init_from=str(tmp_path / "missing")), tmp_path / "c", data=batch_data, progress=False)

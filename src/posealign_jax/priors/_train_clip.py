@@ -18,11 +18,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._types import Array, Float
-from ..models import CLIP, CLIPConfig, CLIPTextConfig, CLIPVisionConfig, clip_from_config, save_clip
+from ..models import CLIP, CLIPConfig, CLIPTextConfig, CLIPTokenizer, CLIPVisionConfig, clip_from_config, save_clip
+from ..models._tokenizers import load_clip_tokenizer
 from . import world
 from ._cli import write_json
 from ._training import adamw, augment, batch_indices, init_state, make_train_step, train_loop, warm_start_params
 from ._vocab import build_clip_tokenizer
+
+TOKENIZER = "tokenizer"  # the run folder's own tokeniser, written before the first step
 
 
 @dataclasses.dataclass(frozen=True)
@@ -131,6 +134,25 @@ def zero_shot(clip: CLIP, images: np.ndarray, species: np.ndarray, *, batch: int
     }
 
 
+def _run_tokenizer(config: ClipTrainConfig, out: Path, *, resume: bool) -> CLIPTokenizer:
+    """The run's tokeniser: the one stored in ``out/tokenizer`` on resume, the warm-start run's own (its ``clip/``
+    snapshot) with ``init_from``, else a new one; stored in ``out/tokenizer`` so that token ids never change mid-run."""
+    stored = out / TOKENIZER
+    if resume and stored.is_dir():
+        return load_clip_tokenizer(stored, max_length=config.max_length)
+    if config.init_from:
+        source = Path(config.init_from) / "clip"
+        if not (source / "vocab.json").is_file():
+            raise ValueError(f"{config.init_from}: no clip/ snapshot with its tokenizer to warm-start from; export the "
+                             "run first (train_clip.py --resume at its last step)")
+        tok = load_clip_tokenizer(source, max_length=config.max_length)
+    else:
+        tok = build_clip_tokenizer(max_length=config.max_length)
+    stored.mkdir(parents=True, exist_ok=True)
+    tok.save(stored)
+    return tok
+
+
 def run(config: ClipTrainConfig, out_dir: str | os.PathLike, *, resume: bool = False, stop_after: int | None = None,
         data: dict | None = None, progress: bool = True) -> dict[str, Any]:
     """Train the tiny CLIP into ``out_dir`` (checkpoint/, clip/ snapshot, metrics.json, history.json)."""
@@ -139,7 +161,7 @@ def run(config: ClipTrainConfig, out_dir: str | os.PathLike, *, resume: bool = F
     out = Path(out_dir)
     train = data if data is not None else load_dataset(config.data)
     images = train["images"]
-    tok = build_clip_tokenizer(max_length=config.max_length)
+    tok = _run_tokenizer(config, out, resume=resume)
     arch = tiny_clip_config(config, resolution=int(images.shape[1]), vocab_size=len(tok.vocab),
                             bos=tok.vocab[tok.bos_token], eos=tok.eos_token_id)
     key = jax.random.PRNGKey(config.seed)

@@ -1,14 +1,15 @@
 """The tiny priors' vocabularies, built from the caption templates: a byte-level BPE for CLIP, a SentencePiece for T5.
 
 Both are trained on the same corpus — every template caption of every species, each also with the pipeline's
-prompt suffix (", a 3d rendering") — and are deterministic. Words outside it tokenise to sub-word pieces the
-models never saw; :func:`check_prompt` (``world.parse_species``) rejects prompts that name no known species.
+prompt suffix (", a 3d rendering") — and are deterministic: the BPE is learnt by :func:`train_bpe` here (the
+``tokenizers`` trainer breaks ties in hash order, so its vocabulary changed from one process to the next). Words
+outside the corpus tokenise to sub-word pieces the models never saw; :func:`check_prompt` (``world.parse_species``) rejects prompts that name no known species.
 """
 
 from __future__ import annotations
 
 import io
-import json
+from collections.abc import Sequence
 
 from ..models import CLIPTokenizer, T5Tokenizer
 from . import world
@@ -23,29 +24,66 @@ def caption_corpus() -> list[str]:
     return sorted(set(caps + [c + PROMPT_SUFFIX for c in caps]))
 
 
-def build_clip_tokenizer(*, max_length: int = 24) -> CLIPTokenizer:
-    """A CLIP byte-level BPE tokeniser (vocab + merges) trained on :func:`caption_corpus` (full words become tokens)."""
-    from tokenizers import Regex, Tokenizer, normalizers, pre_tokenizers, trainers
-    from tokenizers.models import BPE
+def _clip_pre_tokenizer():
+    """CLIP's normaliser and byte-level pre-tokeniser, exactly those :class:`CLIPTokenizer` encodes with."""
+    from tokenizers import Regex, normalizers, pre_tokenizers
 
     from ..models._tokenizers import _CLIP_SPLIT
 
-    tok = Tokenizer(BPE(unk_token=EOS, continuing_subword_prefix="", end_of_word_suffix="</w>"))
-    tok.normalizer = normalizers.Sequence([normalizers.NFC(), normalizers.Replace(Regex(r"\s+"), " "), normalizers.Lowercase()])
-    tok.pre_tokenizer = pre_tokenizers.Sequence(
+    norm = normalizers.Sequence([normalizers.NFC(), normalizers.Replace(Regex(r"\s+"), " "), normalizers.Lowercase()])
+    pre = pre_tokenizers.Sequence(
         [pre_tokenizers.Split(Regex(_CLIP_SPLIT), behavior="removed", invert=True), pre_tokenizers.ByteLevel(add_prefix_space=False)]
     )
-    alphabet = pre_tokenizers.ByteLevel.alphabet()
-    trainer = trainers.BpeTrainer(
-        vocab_size=100_000, min_frequency=1, special_tokens=[BOS, EOS], initial_alphabet=alphabet,
-        end_of_word_suffix="</w>", show_progress=False,
-    )
-    tok.train_from_iterator(caption_corpus(), trainer)
-    model = json.loads(tok.to_str())["model"]
-    vocab = dict(model["vocab"])
-    for ch in sorted(alphabet):  # every byte also ends a word, as in CLIP's own vocabulary
-        vocab.setdefault(ch + "</w>", len(vocab))
-    merges = tuple(tuple(m.split(" ")) if isinstance(m, str) else tuple(m) for m in model["merges"])
+    return norm, pre, sorted(pre_tokenizers.ByteLevel.alphabet())
+
+
+def train_bpe(corpus: Sequence[str], *, max_merges: int | None = None) -> tuple[dict[str, int], tuple[tuple[str, str], ...]]:
+    """A CLIP-style byte-level BPE (``vocab``, ``merges``) learnt from ``corpus``, identical on every run and machine.
+
+    Words are CLIP's pre-tokens with ``</w>`` on their last symbol; each merge joins the most frequent adjacent pair
+    (ties broken by the pair's strings, so no hash order is involved) until every word is one token or ``max_merges``
+    merges are made. The vocabulary is laid out as CLIP's: the 256 byte symbols, the same with ``</w>``, the merged
+    tokens in merge order, then ``<|startoftext|>`` and ``<|endoftext|>``.
+    """
+    norm, pre, alphabet = _clip_pre_tokenizer()
+    freq: dict[str, int] = {}
+    for text in corpus:
+        for piece, _ in pre.pre_tokenize_str(norm.normalize_str(text)):
+            freq[piece] = freq.get(piece, 0) + 1
+    words = {w: [*w[:-1], w[-1] + "</w>"] for w in sorted(freq)}
+    vocab = {ch: i for i, ch in enumerate(alphabet)}
+    for ch in alphabet:
+        vocab[ch + "</w>"] = len(vocab)
+    merges: list[tuple[str, str]] = []
+    while max_merges is None or len(merges) < max_merges:
+        counts: dict[tuple[str, str], int] = {}
+        for w, sym in words.items():
+            for pair in zip(sym, sym[1:]):
+                counts[pair] = counts.get(pair, 0) + freq[w]
+        if not counts:
+            break
+        best = min(counts, key=lambda pair: (-counts[pair], pair))
+        merged = best[0] + best[1]
+        for w, sym in words.items():
+            i, out = 0, []
+            while i < len(sym):
+                if i + 1 < len(sym) and (sym[i], sym[i + 1]) == best:
+                    out.append(merged)
+                    i += 2
+                else:
+                    out.append(sym[i])
+                    i += 1
+            words[w] = out
+        merges.append(best)
+        vocab.setdefault(merged, len(vocab))
+    vocab[BOS] = len(vocab)
+    vocab[EOS] = len(vocab)
+    return vocab, tuple(merges)
+
+
+def build_clip_tokenizer(*, max_length: int = 24) -> CLIPTokenizer:
+    """A CLIP byte-level BPE tokeniser trained on :func:`caption_corpus` (every word a token), the same on every run."""
+    vocab, merges = train_bpe(caption_corpus())
     return CLIPTokenizer(vocab=vocab, merges=merges, max_length=max_length, bos_token=BOS, eos_token=EOS,
                          pad_token=EOS, unk_token=EOS)
 
