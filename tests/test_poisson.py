@@ -59,6 +59,23 @@ def test_identity_jacobian_is_tangent_projection(x64):
     assert np.allclose(J, np.eye(3) - n[:, :, None] * n[:, None, :], atol=1e-10)
 
 
+def test_per_face_gradients_equal_the_sparse_operator(x64):
+    """``face_jacobians`` (a gather) is ``G V`` and ``jacobian_rhs`` (a segment sum) is ``Gᵀ M J`` with igl's G."""
+    import igl
+    from posealign_jax.geometry._poisson import jacobian_rhs
+
+    mesh = load_mesh(SHARED_MESHES / "spot.obj")
+    system = poisson_system(mesh.vertices, mesh.faces)
+    V0, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    G = igl.grad(V0, F)
+    Vx = V0 + 0.05 * np.random.default_rng(0).normal(size=V0.shape)
+    GV = (G @ Vx).reshape(3, len(F), 3).transpose(1, 2, 0)  # J_f[c, d] = row d·F + f, column c
+    assert rel(face_jacobians(system, jnp.asarray(Vx)), GV) < 1e-12
+    J = np.random.default_rng(1).normal(size=(len(F), 3, 3))
+    weighted = (J * igl.doublearea(V0, F).reshape(-1, 1, 1) / 2).transpose(2, 0, 1).reshape(3 * len(F), 3)
+    assert rel(jacobian_rhs(system, jnp.asarray(J)), G.T @ weighted) < 1e-12
+
+
 def test_least_squares_for_inconsistent_laplacian(x64):
     """A δ outside the range of L gives the least-squares solution (the paper's argmin)."""
     mesh = two_spheres()

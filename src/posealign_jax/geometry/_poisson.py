@@ -13,9 +13,10 @@ The solution operator is ``φ = P K P b + μ``: ``P`` removes each component's m
 onto the range of ``L``, which makes the pinned solve the exact least-squares solution), ``K`` is
 the pinned solve (zero at the pinned vertices) and ``μ`` puts back each component's **source**
 vertex mean. ``P K P`` is symmetric, so the backward pass is the same solve applied to the
-cotangent. ``K`` is a ``jax.custom_vjp`` whose forward and backward are one host call through
-``jax.pure_callback`` (``vmap_method="broadcast_all"``: a ``vmap`` over prompts is one
-multi-right-hand-side solve), or, for the on-device backends, plain differentiable JAX. Reverse
+cotangent. For the host backend the whole ``P K P`` is a ``jax.custom_vjp`` whose forward and
+backward are one float64 host call each through ``jax.pure_callback`` (``vmap_method="broadcast_all"``:
+a ``vmap`` over prompts is one multi-right-hand-side solve); for the on-device backends it is plain
+differentiable JAX. Reverse
 mode only for the host backend: a ``custom_vjp`` has no forward-mode (``jvp``/``jacfwd``) rule.
 
 Backends (``backend=``):
@@ -43,15 +44,21 @@ from jax.experimental import sparse
 from scipy.sparse.csgraph import connected_components
 
 from .._types import Array, Float, Int
+from ._corner_sum import corner_sum
 
 BACKENDS = ("auto", "cholespy", "dense", "cg")
 DENSE_MAX_VERTICES = 8000
 
 
 class _HostCholesky:
-    """A factorised pinned Laplacian on the host (static under jit: hashed by identity)."""
+    """A factorised pinned Laplacian on the host (static under jit: hashed by identity).
 
-    def __init__(self, L_pinned: sp.csr_matrix):
+    Besides the raw pinned solve it applies the whole symmetric operator ``P K P`` of :func:`solve_poisson`
+    (component-mean removal, pinning, solve, mean removal) in one float64 call, so a wrapped solve costs one host
+    round trip and no extra device passes.
+    """
+
+    def __init__(self, L_pinned: sp.csr_matrix, labels: np.ndarray, pinned: np.ndarray):
         from cholespy import CholeskySolverD, MatrixType
 
         coo = L_pinned.tocoo()
@@ -63,6 +70,13 @@ class _HostCholesky:
             np.ascontiguousarray(coo.data, dtype=np.float64),
             MatrixType.COO,
         )
+        self._labels = np.asarray(labels, np.int64)
+        self._pinned = np.flatnonzero(pinned)
+        counts = np.bincount(self._labels)
+        self._n_components = len(counts)
+        # (C, V) component averaging matrix: P x = x - (A x)[labels]
+        self._average = sp.csr_matrix((1.0 / counts[self._labels], (self._labels, np.arange(self.n))),
+                                      shape=(len(counts), self.n))
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """Solve ``L_pinned x = b`` for b of shape (n,) or (n, k), float64, on the host."""
@@ -72,10 +86,27 @@ class _HostCholesky:
         self._solver.solve(rhs, out)
         return out
 
+    def _project(self, x: np.ndarray) -> None:
+        """P x in place for x of shape (n, m): subtract each connected component's mean."""
+        if self._n_components == 1:
+            x -= x.mean(axis=0, keepdims=True)
+        else:
+            x -= (self._average @ x)[self._labels]
+
+    def projected_solve(self, b: np.ndarray) -> np.ndarray:
+        """``P K P b`` for b of shape (n, m) in float64: the least-squares solve without the re-centring."""
+        rhs = np.array(b, dtype=np.float64, order="C", copy=True)
+        self._project(rhs)
+        rhs[self._pinned] = 0.0
+        out = np.empty_like(rhs)
+        self._solver.solve(rhs, out)
+        self._project(out)
+        return out
+
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["L", "G", "areas", "components", "component_means", "pinned", "dense_factor", "jacobi"],
+    data_fields=["L", "G", "faces", "grad_basis", "areas", "components", "component_means", "pinned", "dense_factor", "jacobi"],
     meta_fields=["backend", "host_solver", "n_components"],
 )
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +116,9 @@ class PoissonSystem:
     Attributes:
       L: (V, V) BCOO source stiffness matrix ``Gᵀ M G`` (positive semi-definite).
       G: (3F, V) BCOO source gradient operator (``igl.grad`` layout).
+      faces: (F, 3) int32 faces. grad_basis: (F, 3, 3) the same operator per face, ``grad_basis[f, k, d] =
+        G[d·F + f, faces[f, k]]`` (the gradient of corner k's hat function): ``G V`` and ``Gᵀ X`` as a gather
+        and a segment sum, several times faster on CPU than the BCOO products and cheaper under ``vmap``.
       areas: (F,) source face areas.
       components: (V,) int32 connected-component label of each vertex.
       component_means: (C, 3) source vertex mean of each component (solutions are re-centred on it).
@@ -97,6 +131,8 @@ class PoissonSystem:
 
     L: sparse.BCOO
     G: sparse.BCOO
+    faces: Int[Array, "F 3"]
+    grad_basis: Float[Array, "F 3 3"]
     areas: Float[Array, "F"]
     components: Int[Array, "V"]
     component_means: Float[Array, "C 3"]
@@ -163,7 +199,11 @@ def poisson_system(
         raise ValueError(f"face {bad} has zero area; load meshes with load_mesh, which removes degenerate faces")
     L_csr = (-igl.cotmatrix(V, F)).tocsr()
     L_csr.sum_duplicates()
-    G_coo = igl.grad(V, F).tocoo()
+    G_csr = igl.grad(V, F).tocsr()
+    G_coo = G_csr.tocoo()
+    f_rows = np.arange(3)[None, None, :] * F.shape[0] + np.arange(F.shape[0])[:, None, None]  # (F, 1, 3): d·F + f
+    grad_basis = np.asarray(G_csr[np.broadcast_to(f_rows, (F.shape[0], 3, 3)).ravel(),
+                                  np.broadcast_to(F[:, :, None], (F.shape[0], 3, 3)).ravel()]).reshape(F.shape[0], 3, 3)
     L_coo = L_csr.tocoo()
     L_data, L_idx = L_coo.data, np.stack([L_coo.row, L_coo.col], axis=1).astype(np.int32)
     G_data, G_idx = G_coo.data, np.stack([G_coo.row, G_coo.col], axis=1).astype(np.int32)
@@ -182,7 +222,7 @@ def poisson_system(
 
     host_solver = dense_factor = jacobi = None
     if resolved == "cholespy":
-        host_solver = _HostCholesky(L_pinned)
+        host_solver = _HostCholesky(L_pinned, labels, pinned)
     elif resolved == "dense":
         dense_factor = jnp.asarray(np.linalg.cholesky(L_pinned.toarray()))
     else:
@@ -193,6 +233,8 @@ def poisson_system(
     return PoissonSystem(
         L=L_bcoo,
         G=G_bcoo,
+        faces=jnp.asarray(F.astype(np.int32)),
+        grad_basis=jnp.asarray(grad_basis),
         areas=jnp.asarray(areas64),
         components=jnp.asarray(labels.astype(np.int32)),
         component_means=jnp.asarray(means),
@@ -209,18 +251,20 @@ def poisson_system(
 
 
 def _host_solve_callback(solver: _HostCholesky, b: np.ndarray, *, dtype) -> np.ndarray:
-    """Solve for b of shape (..., V, k) (leading axes from vmap) in one multi-RHS host call."""
+    """``P K P b`` for b of shape (..., V, k) (leading axes from vmap) in one multi-RHS host call."""
     b = np.asarray(b)
     lead, (n, k) = b.shape[:-2], b.shape[-2:]
-    flat = np.moveaxis(b.reshape(-1, n, k), 0, 1).reshape(n, -1)
-    x = solver.solve(flat)
+    flat = b.reshape(n, k) if not lead else np.moveaxis(b.reshape(-1, n, k), 0, 1).reshape(n, -1)
+    x = solver.projected_solve(flat)
     # cast to the dtype declared at trace time, whatever precision the buffer arrived in
+    if not lead:
+        return x.astype(dtype, copy=False)
     return np.moveaxis(x.reshape(n, -1, k), 1, 0).reshape(*lead, n, k).astype(dtype)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _host_pinned_solve(solver: _HostCholesky, b: Float[Array, "V k"]) -> Float[Array, "V k"]:
-    """K b on the host: the pinned solve (b's pinned rows must already be zero)."""
+def _host_projected_solve(solver: _HostCholesky, b: Float[Array, "V k"]) -> Float[Array, "V k"]:
+    """``P K P b`` on the host: mean removal, the pinned solve and mean removal again."""
     return jax.pure_callback(
         partial(_host_solve_callback, solver, dtype=b.dtype),
         jax.ShapeDtypeStruct(b.shape, b.dtype),
@@ -229,15 +273,15 @@ def _host_pinned_solve(solver: _HostCholesky, b: Float[Array, "V k"]) -> Float[A
     )
 
 
-def _host_pinned_solve_fwd(solver, b):
-    return _host_pinned_solve(solver, b), None
+def _host_projected_solve_fwd(solver, b):
+    return _host_projected_solve(solver, b), None
 
 
-def _host_pinned_solve_bwd(solver, _, g):
-    return (_host_pinned_solve(solver, g),)  # K is symmetric: the backward pass is the same solve
+def _host_projected_solve_bwd(solver, _, g):
+    return (_host_projected_solve(solver, g),)  # P K P is symmetric: the backward pass is the same solve
 
 
-_host_pinned_solve.defvjp(_host_pinned_solve_fwd, _host_pinned_solve_bwd)
+_host_projected_solve.defvjp(_host_projected_solve_fwd, _host_projected_solve_bwd)
 
 
 def _pinned_operator(system: PoissonSystem, x: Float[Array, "V k"]) -> Float[Array, "V k"]:
@@ -249,8 +293,6 @@ def _pinned_operator(system: PoissonSystem, x: Float[Array, "V k"]) -> Float[Arr
 def _pinned_solve(system: PoissonSystem, b: Float[Array, "V k"]) -> Float[Array, "V k"]:
     """K b: solve the pinned system with zero at the pinned vertices."""
     b = jnp.where(system.pinned[:, None], 0.0, b)
-    if system.backend == "cholespy":
-        return _host_pinned_solve(system.host_solver, b)
     if system.backend == "dense":
         factor = jax.lax.stop_gradient(system.dense_factor).astype(b.dtype)
         return jax.scipy.linalg.cho_solve((factor, True), b)
@@ -309,6 +351,9 @@ def _remove_component_means(system: PoissonSystem, x: Float[Array, "V k"]) -> Fl
 
 def solve_poisson(system: PoissonSystem, b: Float[Array, "V 3"]) -> Float[Array, "V 3"]:
     """(V, 3) least-squares solution of ``L φ = b``, each component re-centred on its source mean."""
+    if system.backend == "cholespy":
+        phi = _host_projected_solve(system.host_solver, b)
+        return phi + system.component_means.astype(phi.dtype)[system.components]
     b = _remove_component_means(system, b)
     phi = _remove_component_means(system, _pinned_solve(system, b))
     return phi + system.component_means.astype(phi.dtype)[system.components]
@@ -331,14 +376,15 @@ def vertices_from_laplacian(system: PoissonSystem, delta: Float[Array, "V 3"]) -
 
 def face_jacobians(system: PoissonSystem, V: Float[Array, "V 3"]) -> Float[Array, "F 3 3"]:
     """(F, 3, 3) per-face Jacobians ``J_f[c, d] = ∂φ_c/∂x_d`` of the map V0 → V (source G)."""
-    GV = system.G.astype(V.dtype) @ V  # (3F, 3): row d·F + f, column c
-    return jnp.transpose(GV.reshape(3, system.n_faces, 3), (1, 2, 0))
+    corners = V[system.faces]  # (F, corner k, c)
+    return jnp.einsum("fkc,fkd->fcd", corners, system.grad_basis.astype(V.dtype))
 
 
 def jacobian_rhs(system: PoissonSystem, J: Float[Array, "F 3 3"]) -> Float[Array, "V 3"]:
     """(V, 3) right-hand side ``Gᵀ M J`` of the Stage II Poisson equation."""
-    weighted = jnp.transpose(J * system.areas.astype(J.dtype)[:, None, None], (2, 0, 1)).reshape(3 * system.n_faces, 3)
-    return system.G.T.astype(J.dtype) @ weighted
+    weighted = J * system.areas.astype(J.dtype)[:, None, None]  # (F, c, d)
+    per_corner = jnp.einsum("fcd,fkd->fkc", weighted, system.grad_basis.astype(J.dtype))  # (F, corner k, c)
+    return corner_sum(per_corner, system.faces, system.n_vertices)
 
 
 def vertices_from_jacobians(system: PoissonSystem, J: Float[Array, "F 3 3"]) -> Float[Array, "V 3"]:
