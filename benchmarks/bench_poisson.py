@@ -8,6 +8,7 @@ the foundation issue targets.
 
     .venv/bin/python benchmarks/bench_poisson.py            # full run (~100k included)
     .venv/bin/python benchmarks/bench_poisson.py --quick    # 5k and 20k only
+    .venv/bin/python benchmarks/bench_poisson.py --backends cholespy   # the CPU default only (the ratios)
 """
 
 from __future__ import annotations
@@ -130,6 +131,7 @@ def bench_mesh(name, mesh, backends, rows):
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="skip the ~100k-vertex mesh")
+    parser.add_argument("--backends", default="cholespy,dense,cg", help="comma-separated backends to time")
     args = parser.parse_args()
     print(f"jax {jax.__version__} on {jax.default_backend()}, float32 inputs, solves in float64 on the host")
     meshes = [("sphere5k", sphere(5_000)), ("sphere20k", sphere(20_000))]
@@ -138,7 +140,7 @@ def main():
     meshes += [("hand.obj", load_mesh(SHARED / "hand.obj")), ("bird.obj", load_mesh(SHARED / "bird.obj"))]
     rows: list[dict] = []
     for name, mesh in meshes:
-        bench_mesh(name, mesh, ["cholespy", "dense", "cg"], rows)
+        bench_mesh(name, mesh, args.backends.split(","), rows)
 
     print("\nratios (cholespy backend, same run):")
     print(

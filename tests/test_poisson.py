@@ -153,3 +153,47 @@ def test_bad_inputs_are_clear():
         vertices_from_jacobians(system, jnp.zeros((mesh.n_faces, 3)))
     with pytest.raises(ValueError, match="belong to no face"):
         poisson_system(np.vstack([mesh.vertices, [[9.0, 9, 9]]]), mesh.faces)
+
+
+def test_corner_sum_vmap_and_grads(x64):
+    """The vertex sum behind ``Gᵀ X``: equals ``segment_sum`` alone, under ``vmap`` (batch folded into columns), under
+    nested ``vmap``, with batched faces, and its reverse derivatives (orders 1 and 2) pass ``check_grads``."""
+    from posealign_jax.geometry._face_gradients import corner_sum
+
+    rng = np.random.default_rng(0)
+    faces = jnp.asarray(rng.integers(0, 7, (10, 3)))
+    x = jnp.asarray(rng.normal(size=(4, 10, 3, 2)))
+    ref = lambda x, f=faces: jax.ops.segment_sum(x.reshape(-1, 2), f.reshape(-1), num_segments=7)  # noqa: E731
+    f = lambda x: corner_sum(x, faces, 7)  # noqa: E731
+    np.testing.assert_allclose(f(x[0]), ref(x[0]), rtol=1e-12)
+    np.testing.assert_allclose(jax.jit(jax.vmap(f))(x), jax.vmap(ref)(x), rtol=1e-12)
+    np.testing.assert_allclose(jax.vmap(jax.vmap(f))(x.reshape(2, 2, 10, 3, 2)), jax.vmap(ref)(x).reshape(2, 2, 7, 2), rtol=1e-12)
+    other = jnp.asarray(rng.integers(0, 7, (4, 10, 3)))
+    np.testing.assert_allclose(jax.vmap(lambda a, b: corner_sum(a, b, 7))(x, other), jax.vmap(ref)(x, other), rtol=1e-12)
+    loss = lambda x: jnp.sum(jnp.sin(f(x)) ** 2)  # noqa: E731
+    check_grads(loss, (x[0],), order=2, modes=["rev"])
+    check_grads(jax.vmap(loss), (x,), order=2, modes=["rev"])
+
+
+def test_face_gradient_maps_are_transposes_with_exact_derivatives(x64):
+    """``G V`` and ``Gᵀ X`` (hand-written derivatives, each the other) against igl's G: values, vmap, check_grads."""
+    import igl
+    from posealign_jax.geometry._face_gradients import apply_gradient, apply_gradient_transpose
+
+    tm = trimesh.creation.icosphere(subdivisions=1)
+    V0, F = np.asarray(tm.vertices), np.asarray(tm.faces)
+    system = poisson_system(V0, F)
+    G = igl.grad(V0, F)
+    rng = np.random.default_rng(2)
+    Vs = jnp.asarray(rng.normal(size=(3, len(V0), 3)))
+    Xs = jnp.asarray(rng.normal(size=(3, len(F), 3, 3)))
+    gv = lambda V: apply_gradient(system.grad_basis, system.faces, V)  # noqa: E731
+    gt = lambda X: apply_gradient_transpose(system.grad_basis, system.faces, X, len(V0))  # noqa: E731
+    want_gv = np.stack([(G @ np.asarray(V)).reshape(3, len(F), 3).transpose(1, 2, 0) for V in Vs])
+    want_gt = np.stack([G.T @ np.asarray(X).transpose(2, 0, 1).reshape(3 * len(F), 3) for X in Xs])
+    np.testing.assert_allclose(jax.vmap(gv)(Vs), want_gv, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(jax.jit(jax.vmap(gt))(Xs), want_gt, rtol=1e-12, atol=1e-12)
+    for fn, x in ((gv, Vs[0]), (gt, Xs[0])):
+        loss = lambda x, fn=fn: jnp.sum(jnp.sin(fn(x)) ** 2)  # noqa: E731
+        check_grads(loss, (x,), order=2, modes=["rev"])
+    check_grads(jax.vmap(lambda V: jnp.sum(jnp.sin(gt(gv(V))) ** 2)), (0.1 * Vs,), order=2, modes=["rev"])

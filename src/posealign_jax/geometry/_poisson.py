@@ -13,10 +13,10 @@ The solution operator is ``φ = P K P b + μ``: ``P`` removes each component's m
 onto the range of ``L``, which makes the pinned solve the exact least-squares solution), ``K`` is
 the pinned solve (zero at the pinned vertices) and ``μ`` puts back each component's **source**
 vertex mean. ``P K P`` is symmetric, so the backward pass is the same solve applied to the
-cotangent. For the host backend the whole ``P K P`` is a ``jax.custom_vjp`` whose forward and
-backward are one float64 host call each through ``jax.pure_callback`` (``vmap_method="broadcast_all"``:
-a ``vmap`` over prompts is one multi-right-hand-side solve); for the on-device backends it is plain
-differentiable JAX. Reverse
+cotangent. ``K`` is a ``jax.custom_vjp`` whose forward and backward are one float64 host call each
+through ``jax.pure_callback`` (``vmap_method="broadcast_all"``: a ``vmap`` over prompts is one
+multi-right-hand-side solve), or, for the on-device backends, plain differentiable JAX. ``P`` stays on
+the device: XLA fuses it (numpy's broadcast over (V, 3) rows took 0.3 ms per pass at 20k). Reverse
 mode only for the host backend: a ``custom_vjp`` has no forward-mode (``jvp``/``jacfwd``) rule.
 
 Backends (``backend=``):
@@ -44,21 +44,16 @@ from jax.experimental import sparse
 from scipy.sparse.csgraph import connected_components
 
 from .._types import Array, Float, Int
-from ._corner_sum import corner_sum
+from ._face_gradients import apply_gradient, apply_gradient_transpose
 
 BACKENDS = ("auto", "cholespy", "dense", "cg")
 DENSE_MAX_VERTICES = 8000
 
 
 class _HostCholesky:
-    """A factorised pinned Laplacian on the host (static under jit: hashed by identity).
+    """A factorised pinned Laplacian on the host (static under jit: hashed by identity)."""
 
-    Besides the raw pinned solve it applies the whole symmetric operator ``P K P`` of :func:`solve_poisson`
-    (component-mean removal, pinning, solve, mean removal) in one float64 call, so a wrapped solve costs one host
-    round trip and no extra device passes.
-    """
-
-    def __init__(self, L_pinned: sp.csr_matrix, labels: np.ndarray, pinned: np.ndarray):
+    def __init__(self, L_pinned: sp.csr_matrix):
         from cholespy import CholeskySolverD, MatrixType
 
         coo = L_pinned.tocoo()
@@ -70,13 +65,6 @@ class _HostCholesky:
             np.ascontiguousarray(coo.data, dtype=np.float64),
             MatrixType.COO,
         )
-        self._labels = np.asarray(labels, np.int64)
-        self._pinned = np.flatnonzero(pinned)
-        counts = np.bincount(self._labels)
-        self._n_components = len(counts)
-        # (C, V) component averaging matrix: P x = x - (A x)[labels]
-        self._average = sp.csr_matrix((1.0 / counts[self._labels], (self._labels, np.arange(self.n))),
-                                      shape=(len(counts), self.n))
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         """Solve ``L_pinned x = b`` for b of shape (n,) or (n, k), float64, on the host."""
@@ -84,23 +72,6 @@ class _HostCholesky:
         rhs = np.array(b, dtype=np.float64, order="C", copy=True)
         out = np.empty_like(rhs)
         self._solver.solve(rhs, out)
-        return out
-
-    def _project(self, x: np.ndarray) -> None:
-        """P x in place for x of shape (n, m): subtract each connected component's mean."""
-        if self._n_components == 1:
-            x -= x.mean(axis=0, keepdims=True)
-        else:
-            x -= (self._average @ x)[self._labels]
-
-    def projected_solve(self, b: np.ndarray) -> np.ndarray:
-        """``P K P b`` for b of shape (n, m) in float64: the least-squares solve without the re-centring."""
-        rhs = np.array(b, dtype=np.float64, order="C", copy=True)
-        self._project(rhs)
-        rhs[self._pinned] = 0.0
-        out = np.empty_like(rhs)
-        self._solver.solve(rhs, out)
-        self._project(out)
         return out
 
 
@@ -222,7 +193,7 @@ def poisson_system(
 
     host_solver = dense_factor = jacobi = None
     if resolved == "cholespy":
-        host_solver = _HostCholesky(L_pinned, labels, pinned)
+        host_solver = _HostCholesky(L_pinned)
     elif resolved == "dense":
         dense_factor = jnp.asarray(np.linalg.cholesky(L_pinned.toarray()))
     else:
@@ -251,11 +222,11 @@ def poisson_system(
 
 
 def _host_solve_callback(solver: _HostCholesky, b: np.ndarray, *, dtype) -> np.ndarray:
-    """``P K P b`` for b of shape (..., V, k) (leading axes from vmap) in one multi-RHS host call."""
+    """Solve for b of shape (..., V, k) (leading axes from vmap) in one multi-RHS host call."""
     b = np.asarray(b)
     lead, (n, k) = b.shape[:-2], b.shape[-2:]
     flat = b.reshape(n, k) if not lead else np.moveaxis(b.reshape(-1, n, k), 0, 1).reshape(n, -1)
-    x = solver.projected_solve(flat)
+    x = solver.solve(flat)
     # cast to the dtype declared at trace time, whatever precision the buffer arrived in
     if not lead:
         return x.astype(dtype, copy=False)
@@ -263,8 +234,8 @@ def _host_solve_callback(solver: _HostCholesky, b: np.ndarray, *, dtype) -> np.n
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _host_projected_solve(solver: _HostCholesky, b: Float[Array, "V k"]) -> Float[Array, "V k"]:
-    """``P K P b`` on the host: mean removal, the pinned solve and mean removal again."""
+def _host_pinned_solve(solver: _HostCholesky, b: Float[Array, "V k"]) -> Float[Array, "V k"]:
+    """K b on the host: the pinned solve (b's pinned rows must already be zero)."""
     return jax.pure_callback(
         partial(_host_solve_callback, solver, dtype=b.dtype),
         jax.ShapeDtypeStruct(b.shape, b.dtype),
@@ -273,15 +244,15 @@ def _host_projected_solve(solver: _HostCholesky, b: Float[Array, "V k"]) -> Floa
     )
 
 
-def _host_projected_solve_fwd(solver, b):
-    return _host_projected_solve(solver, b), None
+def _host_pinned_solve_fwd(solver, b):
+    return _host_pinned_solve(solver, b), None
 
 
-def _host_projected_solve_bwd(solver, _, g):
-    return (_host_projected_solve(solver, g),)  # P K P is symmetric: the backward pass is the same solve
+def _host_pinned_solve_bwd(solver, _, g):
+    return (_host_pinned_solve(solver, g),)  # K is symmetric: the backward pass is the same solve
 
 
-_host_projected_solve.defvjp(_host_projected_solve_fwd, _host_projected_solve_bwd)
+_host_pinned_solve.defvjp(_host_pinned_solve_fwd, _host_pinned_solve_bwd)
 
 
 def _pinned_operator(system: PoissonSystem, x: Float[Array, "V k"]) -> Float[Array, "V k"]:
@@ -293,6 +264,8 @@ def _pinned_operator(system: PoissonSystem, x: Float[Array, "V k"]) -> Float[Arr
 def _pinned_solve(system: PoissonSystem, b: Float[Array, "V k"]) -> Float[Array, "V k"]:
     """K b: solve the pinned system with zero at the pinned vertices."""
     b = jnp.where(system.pinned[:, None], 0.0, b)
+    if system.backend == "cholespy":
+        return _host_pinned_solve(system.host_solver, b)
     if system.backend == "dense":
         factor = jax.lax.stop_gradient(system.dense_factor).astype(b.dtype)
         return jax.scipy.linalg.cho_solve((factor, True), b)
@@ -344,6 +317,8 @@ def _conjugate_gradients(system: PoissonSystem, b: Float[Array, "V k"]) -> Float
 
 def _remove_component_means(system: PoissonSystem, x: Float[Array, "V k"]) -> Float[Array, "V k"]:
     """P x: subtract each connected component's mean (projection onto the range of L)."""
+    if system.n_components == 1:  # the common case: a fused reduction, no segment sum or gather
+        return x - jnp.mean(x, axis=0, keepdims=True)
     sums = jax.ops.segment_sum(x, system.components, num_segments=system.n_components)
     counts = jax.ops.segment_sum(jnp.ones(x.shape[:1], x.dtype), system.components, num_segments=system.n_components)
     return x - (sums / counts[:, None])[system.components]
@@ -351,11 +326,10 @@ def _remove_component_means(system: PoissonSystem, x: Float[Array, "V k"]) -> Fl
 
 def solve_poisson(system: PoissonSystem, b: Float[Array, "V 3"]) -> Float[Array, "V 3"]:
     """(V, 3) least-squares solution of ``L φ = b``, each component re-centred on its source mean."""
-    if system.backend == "cholespy":
-        phi = _host_projected_solve(system.host_solver, b)
-        return phi + system.component_means.astype(phi.dtype)[system.components]
     b = _remove_component_means(system, b)
     phi = _remove_component_means(system, _pinned_solve(system, b))
+    if system.n_components == 1:
+        return phi + system.component_means.astype(phi.dtype)
     return phi + system.component_means.astype(phi.dtype)[system.components]
 
 
@@ -376,15 +350,13 @@ def vertices_from_laplacian(system: PoissonSystem, delta: Float[Array, "V 3"]) -
 
 def face_jacobians(system: PoissonSystem, V: Float[Array, "V 3"]) -> Float[Array, "F 3 3"]:
     """(F, 3, 3) per-face Jacobians ``J_f[c, d] = ∂φ_c/∂x_d`` of the map V0 → V (source G)."""
-    corners = V[system.faces]  # (F, corner k, c)
-    return jnp.einsum("fkc,fkd->fcd", corners, system.grad_basis.astype(V.dtype))
+    return apply_gradient(system.grad_basis.astype(V.dtype), system.faces, V)
 
 
 def jacobian_rhs(system: PoissonSystem, J: Float[Array, "F 3 3"]) -> Float[Array, "V 3"]:
     """(V, 3) right-hand side ``Gᵀ M J`` of the Stage II Poisson equation."""
     weighted = J * system.areas.astype(J.dtype)[:, None, None]  # (F, c, d)
-    per_corner = jnp.einsum("fcd,fkd->fkc", weighted, system.grad_basis.astype(J.dtype))  # (F, corner k, c)
-    return corner_sum(per_corner, system.faces, system.n_vertices)
+    return apply_gradient_transpose(system.grad_basis.astype(J.dtype), system.faces, weighted, system.n_vertices)
 
 
 def vertices_from_jacobians(system: PoissonSystem, J: Float[Array, "F 3 3"]) -> Float[Array, "V 3"]:
