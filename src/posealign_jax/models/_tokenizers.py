@@ -47,6 +47,17 @@ def _special_tokens(folder: Path) -> dict[str, Any]:
     return out
 
 
+def clip_normalizer_and_pre_tokenizer():
+    """CLIP's text normaliser (NFC, whitespace runs to one space, lower case) and byte-level pre-tokeniser."""
+    from tokenizers import Regex, normalizers, pre_tokenizers
+
+    norm = normalizers.Sequence([normalizers.NFC(), normalizers.Replace(Regex(r"\s+"), " "), normalizers.Lowercase()])
+    pre = pre_tokenizers.Sequence(
+        [pre_tokenizers.Split(Regex(_CLIP_SPLIT), behavior="removed", invert=True), pre_tokenizers.ByteLevel(add_prefix_space=False)]
+    )
+    return norm, pre
+
+
 @dataclass(frozen=True, eq=False)
 class CLIPTokenizer:
     """CLIP's byte-level BPE tokeniser; ``tokenizer(texts)`` gives ``(B, max_length)`` int32 ids; equal by content."""
@@ -62,7 +73,7 @@ class CLIPTokenizer:
     _digest: str = field(default="", repr=False)
 
     def __post_init__(self) -> None:
-        from tokenizers import Regex, Tokenizer, normalizers, pre_tokenizers, processors
+        from tokenizers import Tokenizer, processors
         from tokenizers.models import BPE
 
         for name in ("bos_token", "eos_token", "pad_token", "unk_token"):
@@ -79,15 +90,7 @@ class CLIPTokenizer:
                 unk_token=self.unk_token,
             )
         )
-        tok.normalizer = normalizers.Sequence(
-            [normalizers.NFC(), normalizers.Replace(Regex(r"\s+"), " "), normalizers.Lowercase()]
-        )
-        tok.pre_tokenizer = pre_tokenizers.Sequence(
-            [
-                pre_tokenizers.Split(Regex(_CLIP_SPLIT), behavior="removed", invert=True),
-                pre_tokenizers.ByteLevel(add_prefix_space=False),
-            ]
-        )
+        tok.normalizer, tok.pre_tokenizer = clip_normalizer_and_pre_tokenizer()
         tok.add_special_tokens(sorted({self.bos_token, self.eos_token, self.pad_token, self.unk_token}))
         tok.post_processor = processors.RobertaProcessing(
             (self.eos_token, self.vocab[self.eos_token]), (self.bos_token, self.vocab[self.bos_token]), False, False

@@ -3,7 +3,8 @@
 Both are trained on the same corpus — every template caption of every species, each also with the pipeline's
 prompt suffix (", a 3d rendering") — and are deterministic: the BPE is learnt by :func:`train_bpe` here (the
 ``tokenizers`` trainer breaks ties in hash order, so its vocabulary changed from one process to the next). Words
-outside the corpus tokenise to sub-word pieces the models never saw; :func:`check_prompt` (``world.parse_species``) rejects prompts that name no known species.
+outside the corpus tokenise to sub-word pieces the models never saw; :func:`check_prompt` (``world.parse_species``)
+rejects prompts that name no known species.
 """
 
 from __future__ import annotations
@@ -24,19 +25,6 @@ def caption_corpus() -> list[str]:
     return sorted(set(caps + [c + PROMPT_SUFFIX for c in caps]))
 
 
-def _clip_pre_tokenizer():
-    """CLIP's normaliser and byte-level pre-tokeniser, exactly those :class:`CLIPTokenizer` encodes with."""
-    from tokenizers import Regex, normalizers, pre_tokenizers
-
-    from ..models._tokenizers import _CLIP_SPLIT
-
-    norm = normalizers.Sequence([normalizers.NFC(), normalizers.Replace(Regex(r"\s+"), " "), normalizers.Lowercase()])
-    pre = pre_tokenizers.Sequence(
-        [pre_tokenizers.Split(Regex(_CLIP_SPLIT), behavior="removed", invert=True), pre_tokenizers.ByteLevel(add_prefix_space=False)]
-    )
-    return norm, pre, sorted(pre_tokenizers.ByteLevel.alphabet())
-
-
 def train_bpe(corpus: Sequence[str], *, max_merges: int | None = None) -> tuple[dict[str, int], tuple[tuple[str, str], ...]]:
     """A CLIP-style byte-level BPE (``vocab``, ``merges``) learnt from ``corpus``, identical on every run and machine.
 
@@ -45,7 +33,12 @@ def train_bpe(corpus: Sequence[str], *, max_merges: int | None = None) -> tuple[
     merges are made. The vocabulary is laid out as CLIP's: the 256 byte symbols, the same with ``</w>``, the merged
     tokens in merge order, then ``<|startoftext|>`` and ``<|endoftext|>``.
     """
-    norm, pre, alphabet = _clip_pre_tokenizer()
+    from tokenizers import pre_tokenizers
+
+    from ..models._tokenizers import clip_normalizer_and_pre_tokenizer
+
+    norm, pre = clip_normalizer_and_pre_tokenizer()  # exactly what CLIPTokenizer encodes with
+    alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())
     freq: dict[str, int] = {}
     for text in corpus:
         for piece, _ in pre.pre_tokenize_str(norm.normalize_str(text)):
