@@ -59,9 +59,11 @@ CONFIGS = {
     "prior32": (if_topology(32), 32, 8, 16),
     "prior64": (if_topology(32), 64, 4, 16),
     "wide64": (if_topology(64), 64, 2, 16),
-    # IF-I-XL's head size 64 and 32 groups at 192·(1,2,3,4) channels (IF-I-XL: 704·(1,2,3,4)), one image at 64²:
-    # how the shared/single ratio behaves when convolutions dominate, as they do in the real model.
-    "xl_narrow64": (if_topology(192, head_dim=64, groups=32), 64, 1, 16),
+    # IF-I-XL's head size 64, 32 groups and 77 text tokens at 192·(1,2,3,4) and 352·(1,2,3,4) channels (IF-I-XL:
+    # 704·(1,2,3,4)), one image at 64²: how the ratios behave as the widths approach the real model's, where
+    # convolutions dominate.
+    "xl_narrow64": (if_topology(192, head_dim=64, groups=32), 64, 1, 77),
+    "xl_half64": (if_topology(352, head_dim=64, groups=32), 64, 1, 77),
 }
 
 
@@ -145,17 +147,18 @@ def main() -> None:
         print(f"# load average before: {os.getloadavg()[0]:.1f}")
     except OSError:
         pass
-    rows = [bench_unet(name, repeats=args.repeats) for name in args.config or ["prior32", "prior64"]]
-    print()
     print("| config | params | input | diffusers | ours (jit) | ours/diffusers | shared 2-branch | shared/single "
           "| parity | compile single / shared |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|")
-    for r in rows:
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|", flush=True)
+    rows = []
+    for name in args.config or ["prior32", "prior64"]:  # each row as soon as it is measured
+        r = bench_unet(name, repeats=args.repeats)
+        rows.append(r)
         print(
             f"| {r['name']} | {r['params_m']:.1f} M | {r['batch']}×{r['size']}² | {1e3 * r['diffusers']:.0f} ms "
             f"| {1e3 * r['ours']:.0f} ms | {r['ours'] / r['diffusers']:.2f} | {1e3 * r['ours_shared']:.0f} ms "
             f"| {r['ours_shared'] / r['ours']:.2f} | {r['parity']:.1e} | {r['compile_single']:.1f} s / "
-            f"{r['compile_shared']:.1f} s |"
+            f"{r['compile_shared']:.1f} s |", flush=True
         )
     try:
         print(f"\n# load average after: {os.getloadavg()[0]:.1f}")

@@ -162,6 +162,19 @@ def test_sample_cameras_distribution():
     np.testing.assert_array_equal(lights.intensity, 5.0)
 
 
+@pytest.mark.parametrize("ab", [(1.0, 5.0), (2.5, 1.0), (2.0, 3.0)])
+def test_elevation_beta_sampler_matches_scipy(ab):
+    """The elevation sampler's closed forms (a = 1 or b = 1) and its fallback follow Beta(a, b) (Kolmogorov–Smirnov)."""
+    from scipy import stats
+
+    from posealign_jax.render._camera import _beta
+
+    x = np.asarray(jax.jit(lambda k: _beta(k, *ab, 20000, jnp.float32))(jax.random.PRNGKey(1)), np.float64)
+    assert x.min() >= 0.0 and x.max() <= 1.0
+    assert stats.kstest(x, stats.beta(*ab).cdf).pvalue > 1e-3
+    assert stats.kstest(x, stats.beta(ab[0] * 1.15, ab[1]).cdf).pvalue < 1e-6  # the test can tell a 15 % change
+
+
 # ------------------------------------------------------------------------------------------------
 # Exact single-triangle cases, shading and blending by coverage
 

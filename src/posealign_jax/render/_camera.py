@@ -155,13 +155,27 @@ def _cosine_sample(key, axis: Float[Array, "n 3"]) -> Float[Array, "n 3"]:
     return local[:, :1] * t1 + local[:, 1:2] * t2 + local[:, 2:] * axis
 
 
+def _beta(key, a: float, b: float, n: int, dtype) -> Float[Array, " n"]:
+    """``n`` draws of Beta(a, b); exact inverse-CDF forms when a or b is 1, else ``jax.random.beta``.
+
+    Beta(1, b) has CDF ``1 − (1 − x)^b``, so ``1 − U^{1/b}`` (U uniform) is Beta(1, b); Beta(a, 1) is ``U^{1/a}``.
+    The default elevation Beta(1, 5) takes the first form: ``jax.random.beta`` goes through a rejection-sampling
+    gamma whose while loop costs XLA:CPU ~4 s of compilation in every program that samples cameras.
+    """
+    if a == 1.0:
+        return 1.0 - jax.random.uniform(key, (n,), dtype) ** (1.0 / b)
+    if b == 1.0:
+        return jax.random.uniform(key, (n,), dtype) ** (1.0 / a)
+    return jax.random.beta(key, a, b, (n,), dtype)
+
+
 @partial(jax.jit, static_argnums=1, static_argnames="config")
 def sample_cameras(key, n: int, *, config: CameraConfig = CameraConfig()) -> tuple[Camera, PointLight]:
     """``n`` cameras and point lights (leading axis n) drawn from ``config`` with the PRNG ``key``."""
     k_az, k_el, k_fov, k_d, k_l = jax.random.split(key, 5)
     dt = jnp.result_type(float)
     az = jnp.radians(jax.random.uniform(k_az, (n,), dt, *config.azimuth_deg))
-    el = jnp.radians(config.elevation_max_deg * jax.random.beta(k_el, *config.elevation_beta, (n,), dt))
+    el = jnp.radians(config.elevation_max_deg * _beta(k_el, *config.elevation_beta, n, dt))
     fov = jax.random.uniform(k_fov, (n,), dt, *config.fov_deg)
     dist = config.extent * jax.random.uniform(k_d, (n,), dt, *config.distance)
     direction = jnp.stack([jnp.cos(el) * jnp.sin(az), jnp.sin(el), jnp.cos(el) * jnp.cos(az)], axis=-1)
