@@ -7,14 +7,17 @@ STAMP  := $(VENV)/.installed-stamp
 
 .PHONY: test test-slow bench demo clean-venv
 
-$(STAMP): pyproject.toml
+# lpips (the reference for tests/test_lpips.py) is installed without its dependencies: it requires torchvision,
+# whose PyPI wheel does not load against the CPU torch build the test extra pins; the test supplies the trunks.
+$(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
+	$(PY) -m pip install -q --no-deps 'lpips==0.1.4'
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" --durations=30
 
 # The embedded default job (a sitting teddy bear -> "a giraffe", "a horse", "a pig" with the tiny priors) into
 # runs/demo; --overwrite replaces only a folder this tool wrote, so a second `make demo` starts afresh.

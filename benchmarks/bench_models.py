@@ -59,11 +59,11 @@ CONFIGS = {
     "prior32": (if_topology(32), 32, 8, 16),
     "prior64": (if_topology(32), 64, 4, 16),
     "wide64": (if_topology(64), 64, 2, 16),
-    # IF-I-XL's head size 64, 32 groups and 77 text tokens at 192·(1,2,3,4) and 352·(1,2,3,4) channels (IF-I-XL:
+    # IF-I-XL's head size 64, 32 groups and 77 text tokens at 192·(1,2,3,4) and 320·(1,2,3,4) channels (multiples of the head size) (IF-I-XL:
     # 704·(1,2,3,4)), one image at 64²: how the ratios behave as the widths approach the real model's, where
     # convolutions dominate.
     "xl_narrow64": (if_topology(192, head_dim=64, groups=32), 64, 1, 77),
-    "xl_half64": (if_topology(352, head_dim=64, groups=32), 64, 1, 77),
+    "xl_320_64": (if_topology(320, head_dim=64, groups=32), 64, 1, 77),
 }
 
 

@@ -1,6 +1,6 @@
 """``python -m posealign_jax.evaluate`` in-process: a run folder (metrics finite, equal to the run's own metrics.json),
 explicit meshes against hand-computed values (volume of a scaled copy, curvature of a similar mesh), the error policy,
-``--help`` (LPIPS not implemented)."""
+LPIPS from a weights file (zero for an identical mesh, positive for a moved one), ``--help``."""
 
 from __future__ import annotations
 
@@ -42,7 +42,7 @@ def test_evaluate_a_run_folder(files, tmp_path, capsys):
     assert evaluate.main(argv) == 0
     doc = json.loads(out_json.read_text())
     assert [r["prompt"] for r in doc["results"]] == PROMPTS and doc["lpips"] is None
-    assert any("LPIPS is not implemented" in n for n in doc["notes"])
+    assert any("LPIPS skipped" in n and "--lpips FILE" in n for n in doc["notes"])
     for r in doc["results"]:
         for key in ("clip_score", "clip_score_source", "gaussian_curvature_similarity", "mean_aspect_ratio",
                     "self_intersection_ratio", "volume_ratio", "species_accuracy", "pose_kept"):
@@ -102,7 +102,48 @@ def test_evaluate_bad_input_is_one_line_and_exit_2(files, tmp_path, capsys):
         assert err.count("\n") == 1 and err.startswith("evaluate: error:") and expected in err, (argv, err)
 
 
-def test_evaluate_help_says_lpips_is_not_implemented(capsys):
+def _random_lpips_weights(path, *, seed: int = 0):
+    """Random AlexNet-trunk LPIPS weights in lpips.LPIPS's state-dict layout (non-negative linear layers)."""
+    from safetensors.numpy import save_file
+
+    from posealign_jax.models._lpips import _expected
+
+    rng = np.random.default_rng(seed)
+    sd = {}
+    for k, shape in _expected("alex").items():
+        fan_in = int(np.prod(shape[1:])) if len(shape) > 1 else 1
+        w = rng.normal(0, (2.0 / fan_in) ** 0.5, shape) if k.startswith("net.") else rng.uniform(0, 0.1, shape)
+        sd[k] = (np.abs(w) if k.startswith("lin") else w).astype(np.float32)
+    save_file(sd, str(path))
+    return path
+
+
+def test_evaluate_lpips_from_a_weights_file(files, tmp_path, capsys):
+    weights = _random_lpips_weights(tmp_path / "lpips_alex.safetensors")
+    moved = write_moved_copy(tmp_path / "moved.obj", files["mesh"], scale=1.0, shift=(0.0, 0.0, 0.0))
+    v, uv, f = read_obj(moved)
+    v[:, 1] += 0.3 * np.sin(3.0 * v[:, 0])  # a bend: the renders differ
+    moved.write_text("".join([f"v {x:.12g} {y:.12g} {z:.12g}\n" for x, y, z in v] + [f"vt {a:.9g} {b:.9g}\n" for a, b in uv]
+                             + [f"f {a}/{a} {b}/{b} {c}/{c}\n" for a, b, c in f + 1]))
+    base = ["--source", str(files["mesh"]), "--mesh", str(files["mesh"]), "--prompt", "a pig", "--mesh", str(moved), "--prompt",
+            "a giraffe", "--clip", "none", "--evaluator", "none", "--lpips", str(weights), "--lpips-views", "3", "--lpips-size", "64"]
+    assert evaluate.main([*base, "--json", str(tmp_path / "l.json")]) == 0
+    doc = json.loads((tmp_path / "l.json").read_text())
+    same, bent = doc["results"]
+    assert doc["lpips"] == {"weights": str(weights), "net": "alex", "views": 3, "size": 64}
+    assert not any("LPIPS skipped" in n for n in doc["notes"])
+    assert abs(same["lpips"]) < 1e-6 and bent["lpips"] > 1e-4 and same["lpips_views"] == 3
+    assert "LPIPS" in capsys.readouterr().out
+    assert evaluate.main([*base, "--lpips-size", "16"]) == 2
+    assert "at least 32 px" in capsys.readouterr().err
+    pickled = tmp_path / "alex.pth"
+    pickled.write_bytes(b"x")
+    assert evaluate.main([*base[:-6], "--lpips", str(pickled)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "pickled torch file" in err and "save_model" in err
+
+
+def test_evaluate_help_names_lpips(capsys):
     assert evaluate.main(["--help"]) == 0
     text = capsys.readouterr().out
-    assert "LPIPS is not implemented" in text and "--run" in text and "(default 180)" in text
+    assert "--lpips FILE" in text and "none are shipped" in text and "--run" in text and "(default 180)" in text

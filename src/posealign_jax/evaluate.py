@@ -16,7 +16,10 @@ Metrics of each deformed mesh (paper Tables 1-3, in the source's normalised fram
   (the pipeline's camera distribution) that the evaluator classifies as the prompt's species; ``pose_kept`` —
   fraction of those views whose predicted pose equals the source's pose voted over the same views;
   ``source_species_accuracy`` — the species accuracy of the undeformed source for the same prompt (the baseline).
-* **LPIPS is not implemented**: it needs AlexNet/VGG weights, and none are shipped or downloadable here.
+* ``lpips`` (with ``--lpips FILE``): mean over ``lpips_views`` of the CLIP-score azimuths, rendered at
+  ``lpips_size`` pixels, of the LPIPS distance between the source's render and the deformed mesh's
+  (``models.lpips_distance``: AlexNet or VGG-16 trunk). No LPIPS weights are shipped; the file is the state dict
+  of ``lpips.LPIPS`` saved as safetensors (see ``models._lpips``), and without it the metric is skipped.
 
 The library functions (:func:`compute_metrics` and the single metrics) are what ``python -m posealign_jax.run``
 writes into each prompt's ``metrics.json``. Every user error is one line on stderr and exit status 2.
@@ -44,7 +47,9 @@ CLIP_ELEVATION_DEG, CLIP_DISTANCE, CLIP_FOV_DEG = 10.0, 3.0, 60.0
 #: Views per render call of the metrics (one compiled renderer per image size for every mesh and metric).
 RENDER_BATCH = 12
 EVALUATOR_VIEWS = 16
-LPIPS_NOTE = "LPIPS is not implemented: it needs AlexNet/VGG weights, and none are shipped"
+LPIPS_VIEWS, LPIPS_SIZE = 180, 224
+LPIPS_NOTE = ("LPIPS skipped: it needs AlexNet/VGG-16 LPIPS weights, none are shipped; give --lpips FILE (an lpips.LPIPS "
+              "state dict saved as safetensors)")
 
 
 class UsageError(Exception):
@@ -193,12 +198,17 @@ def compute_metrics(
     evaluator_views: int = EVALUATOR_VIEWS,
     seed: int = 0,
     text_features: Float[np.ndarray, "P D"] | None = None,
+    lpips=None,
+    lpips_views: int = LPIPS_VIEWS,
+    lpips_size: int = LPIPS_SIZE,
 ) -> list[dict[str, Any]]:
     """Every metric of each deformed (V, 3) mesh against the source V0 (normalised frame, faces F), one dict each.
 
     ``clip`` (a CLIP with its tokenizer) adds ``clip_score``/``clip_score_source`` (``clip_views`` > 0; the prompts'
     unit ``text_features`` may be given); ``evaluator`` adds the tiny world's metrics for prompts naming one of its
-    species (``evaluator_views`` > 0, cameras from ``seed``). Renders of one size share one buffer plan.
+    species (``evaluator_views`` > 0, cameras from ``seed``); ``lpips`` (``models.LPIPS``) adds ``lpips`` between
+    source and deformed renders (``lpips_views`` CLIP-score azimuths at ``lpips_size`` px). Renders of one size share
+    one buffer plan.
     """
     if len(deformed) != len(prompts):
         raise ValueError(f"compute_metrics: {len(deformed)} meshes but {len(prompts)} prompts")
@@ -214,6 +224,8 @@ def compute_metrics(
         jobs["clip"] = (*clip_score_cameras(clip_views), int(clip.config.vision.image_size))
     if evaluator is not None and evaluator_views > 0:
         jobs["evaluator"] = (*evaluator_cameras(evaluator_views, seed=seed), int(evaluator.config.resolution))
+    if lpips is not None and lpips_views > 0:
+        jobs["lpips"] = (*clip_score_cameras(lpips_views), int(lpips_size))
     settings = {}
     for size in {job[2] for job in jobs.values()}:
         cams = _concat(*(job[0] for job in jobs.values() if job[2] == size))
@@ -237,7 +249,26 @@ def compute_metrics(
                 r["species"] = None  # the prompt names no (or several) tiny-world species
                 continue
             r.update(evaluator_metrics(evaluator, src, im, species=species))
+    if "lpips" in images:
+        src = images["lpips"][0]
+        for r, im in zip(results, images["lpips"][1:]):
+            r["lpips"] = float(np.mean(lpips_distances(lpips, src, im)))
+            r["lpips_views"] = lpips_views
     return results
+
+
+def lpips_distances(lpips, images0: Float[np.ndarray, "N H W 3"], images1: Float[np.ndarray, "N H W 3"]) -> np.ndarray:
+    """(N,) LPIPS distances between paired renders in [0, 1] (``RENDER_BATCH`` pairs per jitted call)."""
+    import jax
+
+    from .models import lpips_distance
+
+    fn = jax.jit(lpips_distance)
+    n = len(images0)
+    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], (-n) % RENDER_BATCH, axis=0)])  # noqa: E731
+    a, b = pad(np.asarray(images0, np.float32)), pad(np.asarray(images1, np.float32))
+    return np.concatenate([np.asarray(fn(lpips, a[i : i + RENDER_BATCH], b[i : i + RENDER_BATCH]))
+                           for i in range(0, len(a), RENDER_BATCH)])[:n]
 
 
 # --- meshes in the source's frame -----------------------------------------------------------------------------------------
@@ -302,8 +333,9 @@ def _parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog="python -m posealign_jax.evaluate",
         description="Metrics of deformed meshes against their source: CLIP score over 180 azimuths, Gaussian-curvature "
-        "similarity, mean aspect ratio, self-intersection ratio, volume relative to the source, and in the tiny world "
-        f"the evaluator's species accuracy and pose-kept rate. {LPIPS_NOTE}.",
+        "similarity, mean aspect ratio, self-intersection ratio, volume relative to the source, in the tiny world "
+        "the evaluator's species accuracy and pose-kept rate, and LPIPS between source and deformed renders when "
+        "--lpips weights are given (none are shipped).",
         epilog="Give either --source with one --mesh per --prompt, or --run DIR (a folder written by "
         "python -m posealign_jax.run: its config.json, source.obj and <prompt>/mesh.obj). Errors: one line, exit status 2.",
     )
@@ -324,6 +356,13 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"random views judged by the evaluator (default {EVALUATOR_VIEWS})")
     p.add_argument("--up", default=None, metavar="AXIS", help="the files' up axis (x, y, z, -x, -y, -z), re-oriented to +y (default: y; "
                    "with --run: the run's)")
+    p.add_argument("--lpips", type=Path, default=None, metavar="FILE",
+                   help="LPIPS weights: an lpips.LPIPS(net='alex'|'vgg') state dict as safetensors, e.g. made with python -c "
+                   "\"import lpips, safetensors.torch as s; s.save_model(lpips.LPIPS(net='alex'), 'lpips_alex.safetensors')\" "
+                   "(default: none, LPIPS skipped)")
+    p.add_argument("--lpips-views", type=int, default=LPIPS_VIEWS, metavar="N",
+                   help=f"CLIP-score azimuths rendered for LPIPS (default {LPIPS_VIEWS})")
+    p.add_argument("--lpips-size", type=int, default=LPIPS_SIZE, metavar="PX", help=f"LPIPS render size (default {LPIPS_SIZE})")
     p.add_argument("--seed", type=int, default=0, help="seed of the evaluator's cameras (default 0)")
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="also write the results as JSON to this file (default: none)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
@@ -418,8 +457,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for i, p in enumerate(prompts):
         if not str(p).strip():
             raise UsageError(f"prompt {i + 1} is empty")
-    if args.views < 0 or args.evaluator_views < 0:
-        raise UsageError("--views and --evaluator-views must be non-negative")
+    if args.views < 0 or args.evaluator_views < 0 or args.lpips_views < 0:
+        raise UsageError("--views, --evaluator-views and --lpips-views must be non-negative")
     if args.json is not None and args.json.exists() and not args.overwrite:
         raise UsageError(f"--json {args.json} already exists; pass --overwrite to replace it")
     try:
@@ -427,7 +466,21 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         deformed = [load_deformed(m, source) for m in mesh_paths]
     except MeshError as err:
         raise UsageError(str(err)) from None
-    notes = [LPIPS_NOTE]
+    notes = []
+    lpips = None
+    if args.lpips is None:
+        notes.append(LPIPS_NOTE)
+    elif args.lpips_views > 0:
+        from .models import LPIPSWeightsError, load_lpips
+        from .models._lpips import MIN_SIZE
+
+        try:
+            lpips = load_lpips(args.lpips)
+        except LPIPSWeightsError as err:
+            raise UsageError(f"--lpips {err}") from None
+        if args.lpips_size < MIN_SIZE[lpips.net]:
+            raise UsageError(f"--lpips-size {args.lpips_size}: the {lpips.net} trunk needs renders of at least "
+                             f"{MIN_SIZE[lpips.net]} px")
     clip = None
     if clip_spec is None:  # the default: the shipped tiny CLIP when it exists
         if _shipped_tiny_exists():
@@ -447,7 +500,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             raise UsageError(f"--evaluator {ev_spec}: not a tiny bundle folder (no MANIFEST.json); give 'tiny', a bundle folder or 'none'")
         evaluator = load_tiny(ev_spec if ev_spec == "tiny" else root, what="--evaluator").evaluator
     results = compute_metrics(np.asarray(source.vertices), deformed, np.asarray(source.faces), prompts, clip=clip,
-                              evaluator=evaluator, clip_views=args.views, evaluator_views=args.evaluator_views, seed=args.seed)
+                              evaluator=evaluator, clip_views=args.views, evaluator_views=args.evaluator_views, seed=args.seed,
+                              lpips=lpips, lpips_views=args.lpips_views, lpips_size=args.lpips_size)
     for r, m in zip(results, mesh_paths):
         r["mesh"] = str(m)
     doc = {
@@ -455,7 +509,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "up": up,
         "clip": clip_spec if clip is not None else None,
         "evaluator": ev_spec if evaluator is not None else None,
-        "lpips": None,
+        "lpips": {"weights": str(args.lpips), "net": lpips.net, "views": args.lpips_views, "size": args.lpips_size} if lpips is not None else None,
         "notes": notes,
         "results": results,
     }
@@ -474,15 +528,17 @@ TABLE_COLUMNS = (
     ("volume_ratio", "volume", "{:.3f}"),
     ("species_accuracy", "species", "{:.2f}"),
     ("pose_kept", "pose kept", "{:.2f}"),
+    ("lpips", "LPIPS", "{:.3f}"),
 )
 
 
 def format_table(results: Sequence[dict[str, Any]]) -> str:
     """The results as an aligned text table (``-`` for metrics not computed)."""
-    rows = [[h for _, h, _ in TABLE_COLUMNS]]
+    columns = [c for c in TABLE_COLUMNS if c[0] != "lpips" or any(r.get("lpips") is not None for r in results)]
+    rows = [[h for _, h, _ in columns]]
     for r in results:
-        rows.append([fmt.format(r[k]) if r.get(k) is not None else "-" for k, _, fmt in TABLE_COLUMNS])
-    widths = [max(len(row[c]) for row in rows) for c in range(len(TABLE_COLUMNS))]
+        rows.append([fmt.format(r[k]) if r.get(k) is not None else "-" for k, _, fmt in columns])
+    widths = [max(len(row[c]) for row in rows) for c in range(len(columns))]
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows)
 
 

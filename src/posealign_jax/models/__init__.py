@@ -6,6 +6,9 @@ from ._clip import CLIP, CLIPConfig, CLIPTextConfig, CLIPVisionConfig, clip_from
 from ._t5 import T5Config, T5Encoder, load_t5, save_t5, t5_from_config
 from ._tokenizers import CLIPTokenizer, T5Tokenizer
 
+# LPIPS (AlexNet / VGG-16 trunk) for the evaluation, from user-supplied weights (see _lpips.py).
+from ._lpips import LPIPS, LPIPSWeightsError, load_lpips, lpips_distance
+
 # IF U-Net with reference-shared attention (see _unet.py, _unet_blocks.py, _unet_config.py, _attention.py).
 from ._attention import Reference, Sharing
 from ._unet import (
@@ -38,6 +41,10 @@ __all__ = [
     "t5_from_config",
     "CLIPTokenizer",
     "T5Tokenizer",
+    "LPIPS",
+    "LPIPSWeightsError",
+    "load_lpips",
+    "lpips_distance",
     "Reference",
     "Sharing",
     "UNet",
