@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 from pathlib import Path
@@ -140,6 +141,32 @@ def write_section(path: Path, section: str) -> None:
     path.write_text(text, encoding="utf-8")
 
 
+def render_figure(runs: dict[str, Path], path: Path, *, seed: int, size: int = 80) -> Path:
+    """One picture of the comparison: the source, then per preset (its first seed's run folder) a row per prompt,
+    each from the four grid azimuths of the run outputs' ``renders.png``."""
+    from posealign_jax.evaluate import load_deformed
+    from posealign_jax.geometry import load_mesh
+    from posealign_jax.pipeline import grid_views, picture_radius, picture_settings, render_grid
+
+    first = next(iter(runs.values()))
+    cfg = json.loads((first / run_cli.CONFIG).read_text())
+    source = load_mesh(first / "source.obj", up=cfg.get("mesh", {}).get("up"))
+    V0, F = np.asarray(source.vertices), np.asarray(source.faces)
+    rows = [("source", V0)]
+    for preset, folder in runs.items():
+        doc = json.loads((folder / run_cli.CONFIG).read_text())
+        for q in doc["prompts"]:
+            rows.append((f"{preset}\n{q['text']}", load_deformed(folder / q["slug"] / "mesh.obj", source)))
+    radius = picture_radius(*(V for _, V in rows))
+    pic = dict(radius=radius, size=size)
+    pic["settings"] = picture_settings([V for _, V in rows], F, frames=1, **pic)
+    grid = render_grid([(label, grid_views(V, F, **pic)) for label, V in rows],
+                       title=f"presets on the default job (seed {seed})")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    grid.save(path)
+    return path
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("experiments/_work/compare"))
@@ -147,6 +174,8 @@ def main(argv=None) -> None:
     p.add_argument("--seeds", default="0,1")
     p.add_argument("--results", type=Path, default=Path("experiments/RESULTS.md"))
     p.add_argument("--note", action="append", default=[], help="a line added under the table")
+    p.add_argument("--figure", type=Path, default=None,
+                   help="also write a render grid of every preset's first seed (e.g. docs/presets.png) and link it under the table")
     ns, extra = p.parse_known_args(argv)
     presets = [s for s in ns.presets.split(",") if s]
     seeds = [int(s) for s in ns.seeds.split(",") if s]
@@ -156,13 +185,18 @@ def main(argv=None) -> None:
             rows.setdefault(preset, {})[seed] = run_one(ns.out / f"{preset}_s{seed}", preset, seed, extra)
             (ns.out / "summary.json").write_text(json.dumps(summarise(rows), indent=1))
     summary = summarise(rows)
+    notes = list(ns.note)
+    if ns.figure is not None:
+        render_figure({p: ns.out / f"{p}_s{seeds[0]}" for p in presets}, ns.figure, seed=seeds[0])
+        rel = Path(os.path.relpath(ns.figure.resolve(), ns.results.resolve().parent))  # the link, from RESULTS.md's folder
+        notes.insert(0, f"Renders (seed {seeds[0]}, every preset and prompt, the four grid azimuths): ![presets]({rel.as_posix()})")
     args = list(argv if argv is not None else sys.argv[1:])
     for i in range(len(args) - 1, -1, -1):  # the notes go under the table, not into the command line
         if args[i] == "--note":
             del args[i : i + 2]
     command = " ".join(["python", "experiments/compare_presets.py", *args])
-    write_section(ns.results, table(summary, command=command, notes=ns.note))
-    print(table(summary, command=command, notes=ns.note))
+    write_section(ns.results, table(summary, command=command, notes=notes))
+    print(table(summary, command=command, notes=notes))
 
 
 if __name__ == "__main__":
