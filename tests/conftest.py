@@ -1,9 +1,24 @@
 """Shared fixtures. x64 is off by default (as for users); geometry checks opt in with ``x64``."""
 
+import atexit
+import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import jax
 import pytest
+
+# A compilation cache for this test session only (a fresh folder, removed at exit, so no test depends on an
+# earlier run). Many tests build the same programs through new closures — every training run's step, every
+# in-process `run.main` — and a repeated XLA compile becomes a cache read: the CLIP tokenizer resume/warm-start
+# test, three training runs, went from 53 s to 25 s. POSEALIGN_TEST_NO_XLA_CACHE=1 turns it off.
+if not os.environ.get("POSEALIGN_TEST_NO_XLA_CACHE"):
+    _XLA_CACHE = tempfile.mkdtemp(prefix="posealign-test-xla-cache-")
+    atexit.register(shutil.rmtree, _XLA_CACHE, ignore_errors=True)
+    jax.config.update("jax_compilation_cache_dir", _XLA_CACHE)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 
 REPO = Path(__file__).resolve().parents[1]
 # Copies of the workplace's ../shared/meshes and ../shared/reference (see their README.md for
