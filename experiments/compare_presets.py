@@ -113,6 +113,23 @@ def summarise(rows: dict[str, dict[int, list[dict]]]) -> dict[str, dict]:
     return out
 
 
+def per_prompt_table(rows: dict[str, dict[int, list[dict]]]) -> list[str]:
+    """Markdown lines: per preset and prompt, species accuracy / pose kept / volume ÷ source (means over seeds) and
+    the evaluator's votes (species, pose) of each seed."""
+    prompts = [m["prompt"] for m in next(iter(next(iter(rows.values())).values()))]
+    lines = ["Per prompt, means over seeds (species accuracy / pose kept / volume ÷ source; the evaluator's vote per seed):", "",
+             "| preset | " + " | ".join(prompts) + " |", "|---|" + "---|" * len(prompts)]
+    for preset, by_seed in rows.items():
+        cells = []
+        for i in range(len(prompts)):
+            ms = [by_seed[s][i] for s in sorted(by_seed)]
+            mean = lambda k: float(np.mean([v for v in (_metric(m, k) for m in ms) if v is not None]))  # noqa: E731
+            votes = ", ".join(f"{m.get('voted_species', '?')} {m.get('voted_pose', '?')}" for m in ms)
+            cells.append(f"{mean('species_accuracy'):.2f} / {mean('pose_kept'):.2f} / {mean('volume_ratio'):.2f} ({votes})")
+        lines.append(f"| {preset} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def table(summary: dict[str, dict], *, command: str, notes: list[str]) -> str:
     fmt = lambda v: "—" if v is None else f"{v[0]:.3f} ± {v[1]:.3f}"  # noqa: E731
     lines = [SECTION, "", f"`{command}`", "",
@@ -185,7 +202,7 @@ def main(argv=None) -> None:
             rows.setdefault(preset, {})[seed] = run_one(ns.out / f"{preset}_s{seed}", preset, seed, extra)
             (ns.out / "summary.json").write_text(json.dumps(summarise(rows), indent=1))
     summary = summarise(rows)
-    notes = list(ns.note)
+    notes = [*per_prompt_table(rows), "", *ns.note]
     if ns.figure is not None:
         render_figure({p: ns.out / f"{p}_s{seeds[0]}" for p in presets}, ns.figure, seed=seeds[0])
         rel = Path(os.path.relpath(ns.figure.resolve(), ns.results.resolve().parent))  # the link, from RESULTS.md's folder

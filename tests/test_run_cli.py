@@ -216,6 +216,17 @@ def test_zero_steps_give_back_the_input_mesh(files, capsys):
     assert "notes.txt" in one_error_line(capsys.readouterr().err) and (out / "notes.txt").read_text() == "mine"
 
 
+def test_a_preset_without_clip_is_still_clip_scored_with_its_bundles_clip(files):
+    out = files["root"] / "meshup_zero"
+    assert main(args_for(files["bundle"], files["mesh"], out, "--preset", "meshup", "--stage2-steps", "0")) == 0
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["models"]["clip"] is None and cfg["models"]["score_clip"] is not None  # optimised without CLIP, scored with it
+    for slug in ("a_giraffe", "a_pig"):
+        m = json.loads((out / slug / "metrics.json").read_text())
+        assert m["clip_views"] == 4 and np.isfinite(m["clip_score"])
+        np.testing.assert_allclose(m["clip_score"], m["clip_score_source"], atol=1e-5)  # zero steps: the source
+
+
 def test_never_overwrites_a_foreign_folder(files, capsys):
     out = files["root"] / "foreign"
     out.mkdir()

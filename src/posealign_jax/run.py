@@ -114,7 +114,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--picture-size", type=int, default=192, metavar="PX", help="pixels per view in renders.png and turntable.gif (default: 192)")
     p.add_argument("--turntable-frames", type=int, default=16, metavar="N", help="frames of turntable.gif (default: 16)")
     p.add_argument("--score-views", type=int, default=180, metavar="N",
-                   help="azimuths of the CLIP score in metrics.json; 0 skips it (default: 180)")
+                   help="azimuths of the CLIP score in metrics.json, with the preset's CLIP or, for presets without one, the "
+                   "tiny bundle's CLIP (or a given --clip folder); 0 skips it (default: 180)")
     p.add_argument("--evaluator-views", type=int, default=16, metavar="N",
                    help="views judged by the tiny evaluator in metrics.json; 0 skips it (default: 16)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -292,10 +293,15 @@ class Models:
     priors: Any
     tiny: Any
     description: dict[str, Any]
+    score_clip: Any = None  # the CLIP of the metrics' CLIP score (the preset's, or one loaded only to score)
 
 
-def load_models(model: str, clip: str, *, need_diffusion: bool, need_clip: bool) -> Models:
-    """Load the models a preset needs from 'tiny', tiny bundle folders or local snapshots (UsageError on failure)."""
+def load_models(model: str, clip: str, *, need_diffusion: bool, need_clip: bool, score: bool = False) -> Models:
+    """Load the models a preset needs from 'tiny', tiny bundle folders or local snapshots (UsageError on failure).
+
+    ``score``: also load a CLIP for the CLIP score when the preset optimises without one — the tiny bundle's own CLIP
+    when ``--model`` is a tiny bundle and ``--clip`` is left at 'tiny', or an explicitly given ``--clip`` folder.
+    """
     from .pipeline import Priors, load_priors
 
     bundles: dict[str, Any] = {}
@@ -326,6 +332,13 @@ def load_models(model: str, clip: str, *, need_diffusion: bool, need_clip: bool)
             clip_model, clip_path, tiny = b.clip, str(b.path), tiny or b
         else:
             clip_model, clip_path = load_clip_spec(clip, prog="run"), str(Path(clip).resolve())
+    score_clip, score_path = clip_model, clip_path
+    if score and not need_clip and (model_bundle is not None or clip != "tiny"):
+        if clip == "tiny" or bundle_root(clip) is not None:
+            b = bundle(model_bundle if clip == "tiny" else str(bundle_root(clip)), "--clip")
+            score_clip, score_path = b.clip, str(b.path)
+        else:
+            score_clip, score_path = load_clip_spec(clip, prog="run"), str(Path(clip).resolve())
     priors = Priors(unet=diffusion.unet, schedule=diffusion.schedule, clip=clip_model, text_encoder=diffusion.text_encoder,
                     resolution=diffusion.resolution)
     desc = {
@@ -337,8 +350,9 @@ def load_models(model: str, clip: str, *, need_diffusion: bool, need_clip: bool)
         "tiny_bundle": None if tiny is None else str(tiny.path),
         "tiny_status": None if tiny is None else tiny.manifest.get("status"),
         "evaluator_spec": "none" if tiny is None else str(tiny.path),
+        "score_clip": score_path,
     }
-    return Models(priors=priors, tiny=tiny, description=desc)
+    return Models(priors=priors, tiny=tiny, description=desc, score_clip=score_clip)
 
 
 def resolve_config(preset: str, args, recommended: dict[str, Any]):
@@ -537,7 +551,7 @@ def execute(args: argparse.Namespace, *, systems: dict | None = None) -> Summary
     if uses_shipped and not (bundle_root("tiny") / "MANIFEST.json").is_file():
         load_tiny("tiny", what="--model" if args.model == "tiny" else "--clip", prog="run")  # raises the loader's message, early
     mesh, mesh_desc = load_source(args.mesh, args.up)
-    models = load_models(args.model, args.clip, need_diffusion=need_diffusion, need_clip=need_clip)
+    models = load_models(args.model, args.clip, need_diffusion=need_diffusion, need_clip=need_clip, score=args.score_views > 0)
     recommended = dict(models.tiny.recommended) if models.tiny is not None else {}
     config, origin, unused = resolve_config(args.preset, args, recommended)
     try:
@@ -621,7 +635,7 @@ def execute(args: argparse.Namespace, *, systems: dict | None = None) -> Summary
                 failures.append(f"{STAGE_NAMES[n]}: {st.failures[i]}; its last good mesh is in {out / slugs[i] / 'mesh.obj'}")
     tiny = models.tiny
     metric_rows = compute_metrics(
-        np.asarray(mesh.vertices), list(finals), np.asarray(mesh.faces), prompts, clip=models.priors.clip,
+        np.asarray(mesh.vertices), list(finals), np.asarray(mesh.faces), prompts, clip=models.score_clip,
         evaluator=None if tiny is None else tiny.evaluator, clip_views=args.score_views, evaluator_views=args.evaluator_views,
         text_features=None if emb.clip_text is None else np.asarray(emb.clip_text),
     )
