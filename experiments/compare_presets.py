@@ -206,7 +206,7 @@ def main(argv=None) -> None:
     if ns.figure is not None:
         render_figure({p: ns.out / f"{p}_s{seeds[0]}" for p in presets}, ns.figure, seed=seeds[0])
         rel = Path(os.path.relpath(ns.figure.resolve(), ns.results.resolve().parent))  # the link, from RESULTS.md's folder
-        notes.insert(0, f"Renders (seed {seeds[0]}, every preset and prompt, the four grid azimuths): ![presets]({rel.as_posix()})")
+        notes[:0] = [f"Renders (seed {seeds[0]}, every preset and prompt, the four grid azimuths): ![presets]({rel.as_posix()})", ""]
     args = list(argv if argv is not None else sys.argv[1:])
     for i in range(len(args) - 1, -1, -1):  # the notes go under the table, not into the command line
         if args[i] == "--note":
