@@ -225,6 +225,12 @@ def test_a_preset_without_clip_is_still_clip_scored_with_its_bundles_clip(files)
         m = json.loads((out / slug / "metrics.json").read_text())
         assert m["clip_views"] == 4 and np.isfinite(m["clip_score"])
         np.testing.assert_allclose(m["clip_score"], m["clip_score_source"], atol=1e-5)  # zero steps: the source
+    from posealign_jax import evaluate  # evaluate --run scores with the same CLIP by default
+
+    assert evaluate.main(["--run", str(out), "--views", "4", "--evaluator-views", "0", "--json", str(files["root"] / "meshup_eval.json")]) == 0
+    for r in json.loads((files["root"] / "meshup_eval.json").read_text())["results"]:
+        m = json.loads((out / run.slugify(r["prompt"]) / "metrics.json").read_text())
+        np.testing.assert_allclose(r["clip_score"], m["clip_score"], atol=1e-4)
 
 
 def test_never_overwrites_a_foreign_folder(files, capsys):

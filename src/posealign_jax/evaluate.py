@@ -432,6 +432,8 @@ def _inputs(args) -> tuple[Path, list[Path], list[str], str | None, str | None, 
         models = cfg.get("models", {})
         up = args.up if args.up is not None else cfg.get("mesh", {}).get("up")
         clip = args.clip if args.clip is not None else models.get("clip_spec")
+        if args.clip is None and clip in (None, "none") and models.get("score_clip"):
+            clip = models["score_clip"]  # a preset optimised without CLIP: the CLIP its run scored with
         ev = args.evaluator if args.evaluator is not None else models.get("evaluator_spec") or "none"
         return args.run / "source.obj", meshes, [p["text"] for p in cfg["prompts"]], up, clip, ev
     if args.source is None:
