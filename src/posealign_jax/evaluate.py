@@ -149,12 +149,16 @@ def clip_image_embeddings(clip, images: Float[np.ndarray, "N H W 3"]) -> np.ndar
     """(N, D) unit CLIP image embeddings of renders in [0, 1] (``RENDER_BATCH`` at a time)."""
     import jax
 
-    features = jax.jit(_clip_image_features)
-    device_clip = clip.replace(tokenizer=None)
-    n = len(images)
-    padded = np.concatenate([images, np.repeat(images[-1:], (-n) % RENDER_BATCH, axis=0)])
-    return np.concatenate([np.asarray(features(device_clip, padded[i : i + RENDER_BATCH]))
-                           for i in range(0, len(padded), RENDER_BATCH)])[:n]
+    return _in_batches(jax.jit(_clip_image_features), clip.replace(tokenizer=None), images)
+
+
+def _in_batches(fn, model, *images: np.ndarray) -> np.ndarray:
+    """``fn(model, *batch)`` over ``RENDER_BATCH`` rows of each image array at a time (the last batch padded by
+    repeating the last row, so one compilation serves every call), concatenated and trimmed to the input length."""
+    n = len(images[0])
+    padded = [np.concatenate([a, np.repeat(a[-1:], (-n) % RENDER_BATCH, axis=0)]) for a in images]
+    return np.concatenate([np.asarray(fn(model, *(a[i : i + RENDER_BATCH] for a in padded)))
+                           for i in range(0, len(padded[0]), RENDER_BATCH)])[:n]
 
 
 def clip_text_embeddings(clip, prompts: Sequence[str]) -> np.ndarray:
@@ -263,12 +267,7 @@ def lpips_distances(lpips, images0: Float[np.ndarray, "N H W 3"], images1: Float
 
     from .models import lpips_distance
 
-    fn = jax.jit(lpips_distance)
-    n = len(images0)
-    pad = lambda a: np.concatenate([a, np.repeat(a[-1:], (-n) % RENDER_BATCH, axis=0)])  # noqa: E731
-    a, b = pad(np.asarray(images0, np.float32)), pad(np.asarray(images1, np.float32))
-    return np.concatenate([np.asarray(fn(lpips, a[i : i + RENDER_BATCH], b[i : i + RENDER_BATCH]))
-                           for i in range(0, len(a), RENDER_BATCH)])[:n]
+    return _in_batches(jax.jit(lpips_distance), lpips, np.asarray(images0, np.float32), np.asarray(images1, np.float32))
 
 
 # --- meshes in the source's frame -----------------------------------------------------------------------------------------
