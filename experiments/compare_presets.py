@@ -160,7 +160,7 @@ def write_section(path: Path, section: str) -> None:
 
 def render_figure(runs: dict[str, Path], path: Path, *, seed: int, size: int = 80) -> Path:
     """One picture of the comparison: the source, then per preset (its first seed's run folder) a row per prompt,
-    each from the four grid azimuths of the run outputs' ``renders.png``."""
+    rendered afresh from the same four azimuths as the runs' ``renders.png``."""
     from posealign_jax.evaluate import load_deformed
     from posealign_jax.geometry import load_mesh
     from posealign_jax.pipeline import grid_views, picture_radius, picture_settings, render_grid
