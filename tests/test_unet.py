@@ -143,6 +143,11 @@ def jit_shared(unet, x, t, text, reference, sharing):
     return unet(x, t, text, reference=reference, sharing=sharing, return_reference=True)
 
 
+@jax.jit
+def jit_shared_target(unet, x, t, text, reference, sharing):
+    return unet(x, t, text, reference=reference, sharing=sharing)
+
+
 class Built:
     """A diffusers model saved with ``save_pretrained``, its output on fixed inputs, and our U-Net loaded from it."""
 
@@ -511,6 +516,25 @@ def test_sharing_disabled_equals_no_reference(shared, sharing):
     out, out_ref = case.ours(sharing)
     assert rel_err(out, case.plain) <= 10 * SAME_RTOL
     assert rel_err(out_ref, case.plain_ref) <= 10 * SAME_RTOL
+
+
+@pytest.mark.parametrize(
+    ("sharing", "stop"),
+    [(Sharing(), ("up", 1)), (Sharing(layers=("down_blocks.2.attentions.0",)), ("down", 2)), (Sharing(layers=()), ("start",))],
+    ids=["all_layers", "down_only", "no_layers"],
+)
+def test_target_only_forward_drops_the_reference_after_its_last_shared_layer(shared, sharing, stop):
+    # without return_reference the reference half stops at the last layer that shares; the target is unchanged
+    from posealign_jax.models._unet_blocks import _reference_stop
+
+    case = shared("share_small")
+    assert _reference_stop(case.unet.config, sharing) == stop
+    both, _ = case.ours(sharing)
+    alone = jit_shared_target(case.unet, *case.target, case.reference, sharing)
+    assert alone.shape == both.shape
+    assert rel_err(alone, both) <= 10 * SAME_RTOL
+    if stop != ("start",):
+        assert rel_err(alone, case.plain) > 1e-4  # it did share
 
 
 @pytest.mark.slow  # op-by-op run of a doubled batch: ~40 s on this shared CPU

@@ -57,7 +57,9 @@ class UNet:
     ``text_states`` the encoder states ``(B, L, text_dim)`` (T5 states for IF). With ``reference`` (a ``Reference``
     of the same batch size and text length) the target and reference run as one batch and every attention layer
     that ``sharing`` selects shares with the reference (see ``_attention``); the reference's own output is what it
-    would be alone. ``return_reference=True`` returns ``(out, out_ref)``. Outputs are float32.
+    would be alone. ``return_reference=True`` returns ``(out, out_ref)``; without it the reference half runs only
+    as far as the last attention layer that shares (what follows cannot change the target's output). Outputs are
+    float32.
     """
 
     config: UNetConfig
@@ -100,15 +102,20 @@ class UNet:
                 f"text_states {sr.shape} vs {text_states.shape}"
             )
         self._check_sharing(sharing)
+        # Without return_reference the reference half is dropped after the last attention layer that shares:
+        # its later layers (IF: the full-resolution up block, the output convolution) cannot reach the target.
         both = module.apply(
             variables,
             jnp.concatenate([x, xr]),
             jnp.concatenate([t, tr]),
             jnp.concatenate([text_states, sr]),
             sharing,
+            not return_reference,
         ).astype(jnp.float32)
+        if not return_reference:
+            return both
         out, out_ref = jnp.split(both, 2)
-        return (out, out_ref) if return_reference else out
+        return out, out_ref
 
     def _check_inputs(self, x, t, text, what):
         c = self.config

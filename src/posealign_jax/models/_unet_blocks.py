@@ -274,7 +274,9 @@ class UpBlock(_BlockBase):
         temb: Float[Array, "B T"],
         text: Float[Array, "B L D"],
         sharing: Sharing | None,
+        keep: int | None = None,
     ) -> Float[Array, "B H2 W2 Co"]:
+        """``keep``: after the last resnet/attention layer (before the upsampler) keep only the first ``keep`` items."""
         c, i = self.config, self.index
         n = c.num_levels
         out_ch = c.block_out_channels[n - 1 - i]
@@ -286,6 +288,8 @@ class UpBlock(_BlockBase):
             if with_attn:
                 path = f"up_blocks.{i}.attentions.{j}"
                 h = self.attention(out_ch, head_dim, path, n - 1 - i, f"attentions_{j}")(h, text, sharing)
+        if keep is not None:
+            h, temb = h[:keep], temb[:keep]
         if i < n - 1:
             h = self.resnet(out_ch, "upsamplers_0", up=True)(h, temb)
         return h
@@ -357,9 +361,17 @@ class UNetModule(nn.Module):
         t: Float[Array, " B"],
         text: Float[Array, "B L D"],
         sharing: Sharing | None = None,
+        target_only: bool = False,
     ) -> Float[Array, "B H W Cout"]:
+        """With ``sharing`` the batch is ``[target; reference]``. ``target_only``: return only the target half's
+        output and carry the reference half only as far as the last attention layer that shares (the reference's
+        later layers cannot change the target's output); otherwise both halves, ``(2B, H, W, Cout)``."""
         c = self.config
         dtype = x.dtype
+        stop = _reference_stop(c, sharing) if target_only and sharing is not None else None
+        half = x.shape[0] // 2
+        if stop == ("start",):  # no layer shares: the reference cannot change the target at all
+            x, t, text, sharing = x[:half], t[:half], text[:half], None
         if c.center_input_sample:
             x = 2 * x - 1.0
         t_emb = timestep_embedding(
@@ -378,13 +390,31 @@ class UNetModule(nn.Module):
         for i in range(c.num_levels):
             h, block_skips = DownBlock(c, i, name=f"down_blocks_{i}")(h, emb, text, sharing)
             skips.extend(block_skips)
+            if stop == ("down", i):
+                h, skips, emb, text, sharing = h[:half], [s[:half] for s in skips], emb[:half], text[:half], None
         h = MidBlock(c, 0, name="mid_block")(h, emb, text, sharing)
+        if stop == ("mid", 0):
+            h, skips, emb, text, sharing = h[:half], [s[:half] for s in skips], emb[:half], text[:half], None
         for i in range(c.num_levels):
             n_res = c.layers_per_block[c.num_levels - 1 - i] + 1
             block_skips, skips = skips[-n_res:], skips[:-n_res]
-            h = UpBlock(c, i, name=f"up_blocks_{i}")(h, block_skips[::-1], emb, text, sharing)
+            last = stop == ("up", i)
+            h = UpBlock(c, i, name=f"up_blocks_{i}")(h, block_skips[::-1], emb, text, sharing, half if last else None)
+            if last:
+                skips, emb, text, sharing = [s[:half] for s in skips], emb[:half], text[:half], None
         h = _ACT[c.act_fn](_group_norm(c.norm_num_groups, c.norm_eps, "conv_norm_out")(h))
         return _conv(c.out_channels, c.conv_out_kernel, "conv_out")(h)
+
+
+def _reference_stop(config: UNetConfig, sharing: Sharing) -> tuple:
+    """The block whose last attention layer is the last one that shares (``("down", i)``, ``("mid", 0)`` or
+    ``("up", i)``), or ``("start",)`` when none shares: where a target-only forward drops the reference half."""
+    stop: tuple = ("start",)
+    for path, level in attention_layers(config):
+        if sharing.shares(path, level):
+            kind, _, rest = path.partition(".")
+            stop = ("mid", 0) if kind == "mid_block" else ("down" if kind == "down_blocks" else "up", int(rest.split(".")[0]))
+    return stop
 
 
 def attention_layers(config: UNetConfig) -> tuple[tuple[str, int], ...]:
