@@ -18,9 +18,13 @@ def main(argv=None) -> None:
     config, ns = parse_config(ClipTrainConfig, argv, description=__doc__, extra=[
         ("--out", {"default": "experiments/_work/runs/clip"}),
         ("--resume", {"action": "store_true", "help": "continue from OUT/checkpoint"}),
+        ("--stop-after", {"type": int, "default": None,
+                          "help": "stop at this step (checkpointed) and export the snapshot there; with --resume and "
+                                  "the checkpoint's own step it only exports (a run cut short on purpose)"}),
     ])
-    write_json(f"{ns.out}/command.json", {"command": " ".join(["python", *sys.argv])})
-    metrics = run(config, ns.out, resume=ns.resume)
+    if not ns.resume:  # a resumed run keeps the command that started it
+        write_json(f"{ns.out}/command.json", {"command": " ".join(["python", *sys.argv])})
+    metrics = run(config, ns.out, resume=ns.resume, stop_after=ns.stop_after)
     print(metrics)
 
 

@@ -76,13 +76,18 @@ def test_evaluator_step_lowers_loss(batch_data):
     assert after < before - 1e-4, (before, after)
 
 
-def test_clip_step_lowers_loss(batch_data, tokenizers):
+@pytest.mark.parametrize("caption_negatives", [False, True])
+def test_clip_step_lowers_loss(batch_data, tokenizers, caption_negatives):
     tok, _ = tokenizers
     arch = tc.tiny_clip_config(TINY_CLIP, resolution=RES, vocab_size=len(tok.vocab), bos=tok.vocab[tok.bos_token],
                                eos=tok.eos_token_id)
     clip = clip_from_config(arch, key=jax.random.PRNGKey(1))
     batch = {"images": jnp.asarray(batch_data["images"]), "ids": jnp.asarray(tok(list(batch_data["caption"]))),
              "species": jnp.asarray(batch_data["species"], jnp.int32)}
+    if caption_negatives:  # every caption of the world as the image->text candidates
+        every = [(c, i) for i, sp in enumerate(world.SPECIES) for c in world.captions_for(sp)]
+        batch["all_ids"] = jnp.asarray(tok([c for c, _ in every]))
+        batch["all_species"] = jnp.asarray([i for _, i in every], jnp.int32)
     # Adam's first step moves every parameter by lr; at 1e-3 that overshoots this transformer (3.05 -> 3.04 here,
     # and up on another machine), at 1e-4 it lowers the loss by ~0.4, far outside rounding
     before, after = _one_step_lowers(lambda p, b, k: tc.clip_loss_fn(clip, p, b, k), clip.params, batch, lr=1e-4)
@@ -277,6 +282,28 @@ def test_contrastive_loss_is_clips_with_distinct_labels():
     a = tc.contrastive_loss(img, txt, jnp.log(10.0), labels)
     b = tc.contrastive_loss(img, txt[jnp.array([1, 0, 2, 4, 3])], jnp.log(10.0), labels)
     np.testing.assert_allclose(float(a), float(b), rtol=1e-5)
+
+
+def test_caption_set_loss_ranks_every_caption():
+    rng = np.random.default_rng(1)
+    img, txt = jnp.asarray(rng.normal(size=(5, 4))), jnp.asarray(rng.normal(size=(5, 4)))
+    labels = jnp.array([0, 0, 1, 2, 2])
+    # with the batch's own captions as the caption set it is the batch loss
+    got = tc.caption_set_loss(img, txt, txt, jnp.log(10.0), labels, labels)
+    np.testing.assert_allclose(float(got), float(tc.contrastive_loss(img, txt, jnp.log(10.0), labels)), rtol=1e-5)
+    # captions of a species absent from the batch are negatives: making one match the images raises the loss
+    unit = lambda a: a / jnp.linalg.norm(a, axis=1, keepdims=True)  # noqa: E731
+    caps = jnp.concatenate([txt, jnp.mean(unit(img), 0, keepdims=True)])
+    worse = tc.caption_set_loss(img, txt, caps, jnp.log(10.0), labels, jnp.array([0, 0, 1, 2, 2, 3]))
+    assert float(worse) > float(got)
+
+
+def test_balanced_indices_draw_species_equally_and_resumably():
+    species = np.repeat(np.arange(3), [100, 300, 600])
+    idx = np.concatenate([tc.balanced_indices(species, 64, i, seed=3) for i in range(60)])
+    freq = np.bincount(species[idx], minlength=3) / len(idx)
+    np.testing.assert_allclose(freq, 1 / 3, atol=0.04)  # unbalanced draws would give 0.1 / 0.3 / 0.6
+    np.testing.assert_array_equal(tc.balanced_indices(species, 64, 7, seed=3), tc.balanced_indices(species, 64, 7, seed=3))
 
 
 def test_warm_start_takes_the_parameters_of_another_run(tmp_path):

@@ -3,6 +3,12 @@
 The loss is CLIP's symmetric InfoNCE with a learnable logit scale (clamped at ln 100, as CLIP does), with one
 change forced by the world's tiny caption space: a batch holds many images of one species, so every caption of
 the same species is a positive (the target row is uniform over them) instead of a false negative.
+
+Two options address what a batch of 64 from a 6-species world does badly (both off by default, so earlier runs
+keep their meaning): ``caption_negatives`` scores each image against *every* caption of the world (6 species ×
+the templates, encoded by the text tower each step) instead of the batch's captions, so its image→text half no
+longer depends on which species happen to share the batch; ``balance_species`` draws batches with every species
+equally likely (the biased world holds 3× fewer giraffes and horses than pigs, which only stand).
 """
 
 from __future__ import annotations
@@ -39,6 +45,8 @@ class ClipTrainConfig:
       seed: initialisation, batch order, augmentation.
       init_from: optional run folder of an earlier tiny-CLIP run with the same architecture whose checkpoint's
         parameters replace the random initialisation (warm start; optimiser, schedule and batch order afresh).
+      caption_negatives: the image→text half of the loss ranks every caption of the world (module docstring).
+      balance_species: batches drawn with species equally likely (with replacement, seeded per step).
     """
 
     data: str = "experiments/_work/data/prior_random"
@@ -59,6 +67,8 @@ class ClipTrainConfig:
     checkpoint_every: int = 250
     log_every: int = 10
     init_from: str = ""
+    caption_negatives: bool = False
+    balance_species: bool = False
 
 
 def tiny_clip_config(config: ClipTrainConfig, *, resolution: int, vocab_size: int, bos: int, eos: int) -> CLIPConfig:
@@ -90,14 +100,42 @@ def contrastive_loss(img: Float[Array, "B P"], txt: Float[Array, "B P"], logit_s
     return 0.5 * (li + lt)
 
 
+def caption_set_loss(img: Float[Array, "B P"], txt: Float[Array, "B P"], captions: Float[Array, "C P"],
+                     logit_scale: Float[Array, ""], labels: Array, caption_labels: Array) -> Float[Array, ""]:
+    """InfoNCE with every caption of the world as the image→text candidates (same species: positives), and the
+    batch's images as the text→image candidates, as in :func:`contrastive_loss`."""
+    scale = jnp.exp(jnp.minimum(logit_scale, math.log(100.0)))
+    logits_i = scale * _unit(img) @ _unit(captions).T
+    same_i = (labels[:, None] == caption_labels[None, :]).astype(jnp.float32)
+    li = -jnp.sum(same_i / same_i.sum(axis=1, keepdims=True) * jax.nn.log_softmax(logits_i, axis=1), axis=1).mean()
+    logits_t = scale * _unit(txt) @ _unit(img).T
+    same_t = (labels[:, None] == labels[None, :]).astype(jnp.float32)
+    lt = -jnp.sum(same_t / same_t.sum(axis=1, keepdims=True) * jax.nn.log_softmax(logits_t, axis=1), axis=1).mean()
+    return 0.5 * (li + lt)
+
+
 def clip_loss_fn(clip: CLIP, params: Any, batch: dict, key: Array) -> tuple[Array, dict]:
-    """The contrastive loss of one batch (images uint8 NHWC, caption ids, species labels), images augmented."""
+    """The contrastive loss of one batch (images uint8 NHWC, caption ids, species labels), images augmented.
+
+    With ``batch["all_ids"]``/``batch["all_species"]`` (every caption of the world) it is :func:`caption_set_loss`.
+    """
     images = augment(batch["images"].astype(jnp.float32) / 255.0, key, shift=2, fill=0.5)
     model = clip.replace(params=params)
     img = model.encode_image(model.preprocess(images))
     txt = model.encode_text(batch["ids"])
-    loss = contrastive_loss(img, txt, params["logit_scale"], batch["species"])
+    if "all_ids" in batch:
+        loss = caption_set_loss(img, txt, model.encode_text(batch["all_ids"]), params["logit_scale"], batch["species"],
+                                batch["all_species"])
+    else:
+        loss = contrastive_loss(img, txt, params["logit_scale"], batch["species"])
     return loss, {"logit_scale": jnp.exp(params["logit_scale"])}
+
+
+def balanced_indices(species: np.ndarray, batch_size: int, step: int, *, seed: int) -> np.ndarray:
+    """Batch ``step`` drawn with replacement, every species equally likely (seeded per step: resumable)."""
+    counts = np.bincount(species)
+    weights = 1.0 / counts[species]
+    return np.random.default_rng([seed, 7, step]).choice(len(species), size=batch_size, p=weights / weights.sum())
 
 
 def species_text_features(clip: CLIP, *, species: tuple[str, ...] = world.SPECIES) -> Float[Array, "S P"]:
@@ -176,9 +214,18 @@ def run(config: ClipTrainConfig, out_dir: str | os.PathLike, *, resume: bool = F
     step = make_train_step(lambda p, b, k: clip_loss_fn(clip, p, b, k), optimizer)
     n = len(images)
 
+    train_species = train["species"].astype(np.int32)
+    extra = {}
+    if config.caption_negatives:
+        every = [(c, i) for i, s in enumerate(world.SPECIES) for c in world.captions_for(s)]
+        extra = {"all_ids": tok([c for c, _ in every]), "all_species": np.array([i for _, i in every], np.int32)}
+
     def batch_fn(i: int) -> dict:
-        idx = batch_indices(n, config.batch_size, i, seed=config.seed)
-        return {"images": images[idx], "ids": uniq_ids[cap_index[idx]], "species": train["species"][idx].astype(np.int32)}
+        if config.balance_species:
+            idx = balanced_indices(train_species, config.batch_size, i, seed=config.seed)
+        else:
+            idx = batch_indices(n, config.batch_size, i, seed=config.seed)
+        return {"images": images[idx], "ids": uniq_ids[cap_index[idx]], "species": train_species[idx], **extra}
 
     state = init_state(clip.params, optimizer, key=k_loop)
     if config.init_from:
@@ -199,4 +246,4 @@ def run(config: ClipTrainConfig, out_dir: str | os.PathLike, *, resume: bool = F
     return result
 
 
-__all__ = ["ClipTrainConfig", "contrastive_loss", "run", "species_text_features", "tiny_clip_config", "zero_shot"]
+__all__ = ["ClipTrainConfig", "balanced_indices", "caption_set_loss", "contrastive_loss", "run", "species_text_features", "tiny_clip_config", "zero_shot"]
