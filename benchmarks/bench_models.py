@@ -6,7 +6,9 @@ U-Net and times, on the same inputs:
 
 - diffusers' forward (torch CPU, ``inference_mode``, its default ``AttnAddedKVProcessor2_0``),
 - our jitted forward (compile reported separately),
-- our two-branch forward (target + reference with shared attention in every attention layer) vs our single one.
+- our two-branch forward (target + reference with shared attention in every attention layer) vs our single one:
+  the call Stage II makes, returning the target's output only (the reference half stops after the last attention
+  layer that shares), and beside it the same call with ``return_reference=True`` (both halves to the end).
 
 Correctness first: the parity of our output with diffusers' is printed with the times. Medians of interleaved
 runs after a warm-up; torch uses ``torch.set_num_threads(<cores this process may use>)``, XLA:CPU its default one-thread-per-core
@@ -67,6 +69,19 @@ CONFIGS = {
 }
 
 
+def _shipped_config() -> dict:
+    """The shipped tiny IF's U-Net config (``priors/weights/tiny/unet``) as diffusers' constructor takes it."""
+    import json
+    from importlib.resources import files
+
+    raw = json.loads((files("posealign_jax.priors") / "weights" / "tiny" / "unet" / "config.json").read_text())
+    return {k: v for k, v in raw.items() if not k.startswith("_")}
+
+
+# the embedded default's own U-Net as Stage II calls it: 8 views × (conditional, unconditional), 32 text tokens
+CONFIGS["shipped32"] = (_shipped_config(), 32, 16, 32)
+
+
 def median_interleaved(fns: dict, *, repeats: int) -> dict:
     """Median seconds per call of each function, calls interleaved round-robin (after one warm-up each)."""
     for fn in fns.values():
@@ -100,6 +115,8 @@ def bench_unet(name: str, *, repeats: int) -> dict:
 
     single = jax.jit(lambda u, x, t, s: u(x, t, s))
     shared = jax.jit(lambda u, x, t, s, r: u(x, t, s, reference=r, sharing=Sharing()))
+    # the same two-branch call returning the reference's output too (the reference then runs to the end)
+    shared_both = jax.jit(lambda u, x, t, s, r: u(x, t, s, reference=r, sharing=Sharing(), return_reference=True))
 
     t0 = time.perf_counter()
     ours = np.asarray(single(unet, *args))
@@ -107,6 +124,7 @@ def bench_unet(name: str, *, repeats: int) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(shared(unet, *args, ref))
     compile_shared = time.perf_counter() - t0
+    jax.block_until_ready(shared_both(unet, *args, ref))
 
     def torch_forward():
         with torch.inference_mode():
@@ -120,6 +138,7 @@ def bench_unet(name: str, *, repeats: int) -> dict:
             "diffusers": torch_forward,
             "ours": lambda: jax.block_until_ready(single(unet, *args)),
             "ours_shared": lambda: jax.block_until_ready(shared(unet, *args, ref)),
+            "ours_shared_both": lambda: jax.block_until_ready(shared_both(unet, *args, ref)),
         },
         repeats=repeats,
     )
@@ -148,8 +167,8 @@ def main() -> None:
     except OSError:
         pass
     print("| config | params | input | diffusers | ours (jit) | ours/diffusers | shared 2-branch | shared/single "
-          "| parity | compile single / shared |")
-    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|", flush=True)
+          "| with reference output / single | parity | compile single / shared |")
+    print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|", flush=True)
     rows = []
     for name in args.config or ["prior32", "prior64"]:  # each row as soon as it is measured
         r = bench_unet(name, repeats=args.repeats)
@@ -157,7 +176,7 @@ def main() -> None:
         print(
             f"| {r['name']} | {r['params_m']:.1f} M | {r['batch']}×{r['size']}² | {1e3 * r['diffusers']:.0f} ms "
             f"| {1e3 * r['ours']:.0f} ms | {r['ours'] / r['diffusers']:.2f} | {1e3 * r['ours_shared']:.0f} ms "
-            f"| {r['ours_shared'] / r['ours']:.2f} | {r['parity']:.1e} | {r['compile_single']:.1f} s / "
+            f"| {r['ours_shared'] / r['ours']:.2f} | {r['ours_shared_both'] / r['ours']:.2f} | {r['parity']:.1e} | {r['compile_single']:.1f} s / "
             f"{r['compile_shared']:.1f} s |", flush=True
         )
     try:

@@ -24,7 +24,8 @@ def main(argv=None) -> None:
     p.add_argument("--evaluator-run", default="experiments/_work/runs/evaluator")
     p.add_argument("--scales", default="1,2,4,7.5,12,20", help="comma-separated guidance scales")
     p.add_argument("--n", type=int, default=16, help="samples per species and scale")
-    p.add_argument("--steps", type=int, default=50, help="DDIM steps")
+    p.add_argument("--steps", type=int, default=50, help="sampler steps")
+    p.add_argument("--sampler", choices=("ddim", "ddpm"), default="ddim", help="DDIM (eta = 0) or ancestral DDPM")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="JSON file to write (must not exist)")
     a = p.parse_args(argv)
@@ -45,14 +46,14 @@ def main(argv=None) -> None:
     for s in [float(x) for x in a.scales.split(",")]:
         t0 = time.perf_counter()
         m = if_sample_metrics(unet, schedule, t5, evaluator, n=a.n, steps=a.steps, guidance_scale=s,
-                              key=jax.random.PRNGKey(a.seed))
+                              key=jax.random.PRNGKey(a.seed), sampler=a.sampler)
         per = {k: round(v["species_accuracy"], 3) for k, v in m["per_species"].items()}
         row = {"guidance_scale": s, "species_accuracy": per, "mean": round(m["species_accuracy_mean"], 3),
                "min": round(m["species_accuracy_min"], 3), "biased_standing": m["biased_standing_rate"],
                "seconds": round(time.perf_counter() - t0, 1), "full": m}
         rows.append(row)
         print(json.dumps({k: v for k, v in row.items() if k != "full"}), flush=True)
-        out.write_text(json.dumps({"if_run": a.if_run, "n": a.n, "steps": a.steps, "seed": a.seed,
+        out.write_text(json.dumps({"if_run": a.if_run, "n": a.n, "steps": a.steps, "sampler": a.sampler, "seed": a.seed,
                                    "species": list(world.SPECIES), "rows": rows}, indent=1))
 
 

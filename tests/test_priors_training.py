@@ -184,6 +184,51 @@ def test_ddim_sampler_matches_diffusers():
     np.testing.assert_allclose(ours, x.numpy(), rtol=1e-4, atol=1e-4)
 
 
+def test_zero_shot_splits_trained_and_never_trained_pairs(batch_data, tokenizers):
+    from posealign_jax.models import CLIP
+
+    tok, _ = tokenizers
+    arch = tc.tiny_clip_config(TINY_CLIP, resolution=RES, vocab_size=len(tok.vocab), bos=tok.vocab[tok.bos_token],
+                               eos=tok.eos_token_id)
+    clip = CLIP(params=clip_from_config(arch, key=jax.random.PRNGKey(2)).params, config=arch, tokenizer=tok)
+    sp, pose = batch_data["species"], (batch_data["pose"] + 1) % len(world.POSES)  # a sitting giraffe among them
+    m = tc.zero_shot(clip, batch_data["images"], sp, pose=pose)
+    never = [world.POSES[q] not in world.TRAINING_POSES[world.SPECIES[s]] for s, q in zip(sp, pose)]
+    assert any(never) and not all(never)
+    assert m["n_images_untrained_pairs"] == sum(never) and m["n_images_trained_pairs"] == len(sp) - sum(never)
+    total = (m["zero_shot_top1_trained_pairs"] * m["n_images_trained_pairs"]
+             + m["zero_shot_top1_untrained_pairs"] * m["n_images_untrained_pairs"]) / len(sp)
+    assert np.isclose(total, m["zero_shot_top1"])
+    assert "zero_shot_top1_trained_pairs" not in tc.zero_shot(clip, batch_data["images"], sp)
+
+
+def test_ddpm_sampler_matches_diffusers(monkeypatch):
+    import torch
+    from diffusers import DDPMScheduler
+    from diffusers.schedulers import scheduling_ddpm
+
+    cfg = td.scheduler_config(td.DiffusionTrainConfig())
+    schedule = schedule_from_config(cfg)
+    model = _LinearEps(jnp.float32(0.3))
+    cond, uncond = jnp.full((3, 4), 0.2), jnp.zeros((3, 4))
+    key, steps = jax.random.PRNGKey(1), 10
+    ours = np.asarray(td.ddpm_sample(model, schedule, cond, uncond, key=key, n=2, steps=steps, guidance_scale=2.0, resolution=8))
+    # the same draws as ddpm_sample: the start from the first key, one noise per step from the second
+    k0, k_steps = jax.random.split(key)
+    noises = [torch.from_numpy(np.array(jax.random.normal(k, (2, 8, 8, 3)))).double() for k in jax.random.split(k_steps, steps)]
+    drawn = iter(noises)
+    monkeypatch.setattr(scheduling_ddpm, "randn_tensor", lambda *a, **k: next(drawn))
+    sched = DDPMScheduler.from_config(cfg)
+    sched.set_timesteps(steps)
+    x = torch.from_numpy(np.array(jax.random.normal(k0, (2, 8, 8, 3)))).double()
+    for t in sched.timesteps:
+        e_c, e_u = 0.3 * x + 0.2, 0.3 * x
+        x = sched.step(e_u + 2.0 * (e_c - e_u), t, x).prev_sample
+    np.testing.assert_allclose(ours, x.numpy(), rtol=1e-4, atol=1e-4)
+    assert np.abs(ours - np.asarray(td.ddim_sample(model, schedule, cond, uncond, key=key, n=2, steps=steps,
+                                                   guidance_scale=2.0, resolution=8))).max() > 1e-2  # not DDIM
+
+
 def test_vote():
     logits = jnp.log(jnp.array([[0.6, 0.4], [0.6, 0.4], [0.01, 0.99]]))  # two weak votes for 0, one strong for 1
     assert int(vote(logits)) == 1

@@ -3,7 +3,7 @@
 Metrics, all on ``world.HELD_OUT`` individuals (never trained on):
   * evaluator: single-view species and pose accuracy (and the 8-view vote) on white renders;
   * tiny CLIP: zero-shot species top-1 of single renders (random backgrounds; template-ensembled texts);
-  * tiny IF: DDIM samples with CFG for each species prompt (``"a giraffe, a 3d rendering"``…), judged by the
+  * tiny IF: DDIM (or ancestral DDPM: ``sampler``) samples with CFG for each species prompt (``"a giraffe, a 3d rendering"``…), judged by the
     evaluator — the fraction judged the prompted species, and for the biased species (only standing in the priors'
     data) the fraction judged standing.
 A component whose run folder is absent is reported as not measured; shipping needs all three.
@@ -42,7 +42,8 @@ class EvalPriorsConfig:
     Attributes:
       evaluator_run, clip_run, if_run: the training run folders (``experiments/train_*.py --out``).
       held_out_white, held_out_random: HELD_OUT datasets (``make_datasets.py``).
-      samples_per_species, sample_steps, guidance_scale, seed: the IF samples (DDIM, η = 0, CFG).
+      samples_per_species, sample_steps, guidance_scale, seed, sampler: the IF samples (CFG; ``"ddim"``, η = 0, or
+        ``"ddpm"``, ancestral).
       ship: write the bundle (``bundle``) with its MANIFEST; needs all three runs.
       smoke, smoke_images: a small held-out image set written with the bundle, whose metrics (:func:`smoke_metrics`)
         the MANIFEST records and the fast test suite reproduces from the shipped weights.
@@ -60,6 +61,7 @@ class EvalPriorsConfig:
     sample_steps: int = 50
     guidance_scale: float = 4.0
     seed: int = 0
+    sampler: str = "ddim"
     ship: bool = False
     bundle: str = "src/posealign_jax/priors/weights/tiny"
     smoke: str = "tests/data/tiny_smoke.npz"
@@ -77,17 +79,26 @@ def prompt_for(species: str) -> str:
     return world.captions_for(species)[0] + PROMPT_SUFFIX
 
 
-def if_sample_metrics(unet, schedule, t5, evaluator, *, n: int, steps: int, guidance_scale: float, key) -> dict[str, Any]:
-    """Sample ``n`` images per species prompt and judge them by the evaluator (species, and pose for biased species)."""
+def if_sample_metrics(unet, schedule, t5, evaluator, *, n: int, steps: int, guidance_scale: float, key,
+                      sampler: str = "ddim") -> dict[str, Any]:
+    """Sample ``n`` images per species prompt and judge them by the evaluator (species, and pose for biased species).
+
+    ``sampler``: ``"ddim"`` (η = 0) or ``"ddpm"`` (ancestral, diffusers' ``DDPMScheduler``), ``steps`` steps.
+    """
     from ._evaluator import classify
-    from ._train_diffusion import ddim_sample
+    from ._train_diffusion import ddim_sample, ddpm_sample
+
+    samplers = {"ddim": ddim_sample, "ddpm": ddpm_sample}
+    if sampler not in samplers:
+        raise ValueError(f"sampler must be one of {sorted(samplers)}, got {sampler!r}")
 
     res = int(unet.config.sample_size if not isinstance(unet.config.sample_size, tuple) else unet.config.sample_size[0])
     ids, mask = t5.tokenize([prompt_for(s) for s in world.SPECIES] + [""])
     states = np.asarray(t5.encode(ids, mask))
-    out: dict[str, Any] = {"per_species": {}, "samples_per_species": n, "sample_steps": steps, "guidance_scale": guidance_scale}
+    out: dict[str, Any] = {"per_species": {}, "samples_per_species": n, "sample_steps": steps, "guidance_scale": guidance_scale,
+                           "sampler": sampler}
     for i, s in enumerate(world.SPECIES):
-        x = ddim_sample(unet, schedule, states[i], states[-1], key=jax.random.fold_in(key, i), n=n, steps=steps,
+        x = samplers[sampler](unet, schedule, states[i], states[-1], key=jax.random.fold_in(key, i), n=n, steps=steps,
                         guidance_scale=guidance_scale, resolution=res)
         ls, lp = classify(evaluator, (np.asarray(x) + 1.0) / 2.0)
         row = {"species_accuracy": float(np.mean(ls.argmax(-1) == evaluator.config.species.index(s))),
@@ -126,9 +137,9 @@ def measure(config: EvalPriorsConfig) -> dict[str, Any]:
         m["clip"] = {}
         if Path(config.held_out_random).exists():
             rnd = load_dataset(config.held_out_random)
-            m["clip"]["random_background"] = zero_shot(clip, rnd["images"], rnd["species"])
+            m["clip"]["random_background"] = zero_shot(clip, rnd["images"], rnd["species"], pose=rnd.get("pose"))
         if white is not None:
-            m["clip"]["white_background"] = zero_shot(clip, white["images"], white["species"])
+            m["clip"]["white_background"] = zero_shot(clip, white["images"], white["species"], pose=white.get("pose"))
     snap = Path(config.if_run) / "snapshot"
     if snap.exists() and evaluator is not None:
         from ..guidance import load_schedule
@@ -136,7 +147,8 @@ def measure(config: EvalPriorsConfig) -> dict[str, Any]:
 
         m["tiny_if"] = if_sample_metrics(load_unet(snap / "unet"), load_schedule(snap), load_t5(snap), evaluator,
                                          n=config.samples_per_species, steps=config.sample_steps,
-                                         guidance_scale=config.guidance_scale, key=jax.random.PRNGKey(config.seed))
+                                         guidance_scale=config.guidance_scale, key=jax.random.PRNGKey(config.seed),
+                                         sampler=config.sampler)
     values = {
         "clip_zero_shot_top1": m.get("clip", {}).get("random_background", {}).get("zero_shot_top1"),
         "evaluator_species_accuracy": m.get("evaluator", {}).get("species_accuracy"),
@@ -175,6 +187,17 @@ def results_section(m: dict[str, Any], *, command: str) -> str:
     for k, a in m["acceptance"].items():
         met = "—" if a["met"] is None else ("yes" if a["met"] else "**no**")
         lines.append(f"| {k} | {fmt(a['value'])} | {a['threshold']:.2f} | {met} |")
+    rb = m.get("clip", {}).get("random_background") or {}
+    if rb.get("zero_shot_top1_trained_pairs") is not None:
+        lines.append(f"\ntiny CLIP zero-shot on the (species, pose) pairs it was trained on: "
+                     f"{rb['zero_shot_top1_trained_pairs']:.3f} ({rb['n_images_trained_pairs']} renders); on the pairs the "
+                     f"biased world never shows it ({', '.join(world.BIASED_SPECIES)} not standing): "
+                     f"{fmt(rb['zero_shot_top1_untrained_pairs'])} ({rb['n_images_untrained_pairs']}); by species: "
+                     + ", ".join(f"{k} {v:.2f}" for k, v in rb["by_species"].items()) + ".")
+    if "tiny_if" in m:
+        t = m["tiny_if"]
+        lines.append(f"\ntiny IF sampler: {t.get('sampler', 'ddim')}, {t['sample_steps']} steps, guidance scale "
+                     f"{t['guidance_scale']}, {t['samples_per_species']} samples per species.")
     for name, run in m.get("runs", {}).items():
         r, h = run.get("metrics") or {}, run.get("history") or {}
         if r:
@@ -256,7 +279,8 @@ def recommended_settings(config: EvalPriorsConfig, *, resolution: int) -> dict[s
     return {"resolution": resolution, "stage1_steps": config.stage1_steps, "stage1_views": config.stage1_views,
             "stage2_steps": config.stage2_steps, "stage2_views": config.stage2_views,
             "guidance_scale": config.run_guidance_scale, "sample_steps": config.sample_steps,
-            "sample_guidance_scale": config.guidance_scale}
+            "sample_guidance_scale": config.guidance_scale,
+            "sampler": config.sampler}
 
 
 def ship(config: EvalPriorsConfig, m: dict[str, Any], *, command: str) -> Path:

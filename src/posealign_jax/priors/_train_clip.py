@@ -152,8 +152,13 @@ def _image_features(clip: CLIP, images01):
     return _unit(clip.encode_image(clip.preprocess(images01)))
 
 
-def zero_shot(clip: CLIP, images: np.ndarray, species: np.ndarray, *, batch: int = 256) -> dict[str, Any]:
-    """Zero-shot species top-1 of single renders ``images`` (uint8 NHWC) against the template-ensembled species texts."""
+def zero_shot(clip: CLIP, images: np.ndarray, species: np.ndarray, *, pose: np.ndarray | None = None,
+              batch: int = 256) -> dict[str, Any]:
+    """Zero-shot species top-1 of single renders ``images`` (uint8 NHWC) against the template-ensembled species texts.
+
+    With ``pose`` (pose indices) also the top-1 on the (species, pose) pairs the priors were trained on and on
+    those they never saw (the biased species outside their training poses, e.g. a sitting giraffe).
+    """
     text = species_text_features(clip)
     single = jnp.stack([_unit(clip.encode_text(clip.tokenize([f"a 3d rendering of {world.captions_for(s)[0]}"])))[0]
                         for s in world.SPECIES])
@@ -164,12 +169,18 @@ def zero_shot(clip: CLIP, images: np.ndarray, species: np.ndarray, *, batch: int
         pred1.append(np.asarray(jnp.argmax(f @ single.T, -1)))
     pred, pred1 = np.concatenate(pred), np.concatenate(pred1)
     species = species.astype(int)
-    return {
+    out = {
         "n_images": int(len(species)),
         "zero_shot_top1": float(np.mean(pred == species)),
         "zero_shot_top1_single_template": float(np.mean(pred1 == species)),
         "by_species": {s: float(np.mean(pred[species == i] == i)) for i, s in enumerate(world.SPECIES) if np.any(species == i)},
     }
+    if pose is not None:
+        trained = np.array([world.POSES[int(q)] in world.TRAINING_POSES[world.SPECIES[s]] for s, q in zip(species, pose)], bool)
+        for name, sel in (("trained_pairs", trained), ("untrained_pairs", ~trained)):
+            out[f"zero_shot_top1_{name}"] = float(np.mean(pred[sel] == species[sel])) if sel.any() else None
+            out[f"n_images_{name}"] = int(sel.sum())
+    return out
 
 
 def _run_tokenizer(config: ClipTrainConfig, out: Path, *, resume: bool) -> CLIPTokenizer:
@@ -240,7 +251,7 @@ def run(config: ClipTrainConfig, out_dir: str | os.PathLike, *, resume: bool = F
     save_clip(out / "clip", trained)
     if data is None and Path(config.held_out).exists():
         held = load_dataset(config.held_out)
-        result["held_out"] = zero_shot(trained, held["images"], held["species"])
+        result["held_out"] = zero_shot(trained, held["images"], held["species"], pose=held.get("pose"))
     write_json(out / "metrics.json", result)
     write_json(out / "config.json", config)
     return result

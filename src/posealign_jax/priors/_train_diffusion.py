@@ -181,6 +181,43 @@ def ddim_sample(unet: UNet, schedule: NoiseSchedule, cond: Float[Array, "L D"], 
     return x
 
 
+def ddpm_step(x: Float[Array, "n H W C"], eps: Float[Array, "n H W C"], a: Float[Array, ""], a_prev: Float[Array, ""],
+              z: Float[Array, "n H W C"]) -> Float[Array, "n H W C"]:
+    """One ancestral step of diffusers' ``DDPMScheduler`` (``fixed_small`` variance, ``clip_sample`` at 1) from a
+    timestep with ``ᾱ = a`` to one with ``ᾱ = a_prev`` (1 after the last), with the step's noise ``z`` given."""
+    beta = 1.0 - a / a_prev
+    x0 = jnp.clip((x - jnp.sqrt(1.0 - a) * eps) / jnp.sqrt(a), -1.0, 1.0)
+    mean = (jnp.sqrt(a_prev) * beta / (1.0 - a)) * x0 + (jnp.sqrt(1.0 - beta) * (1.0 - a_prev) / (1.0 - a)) * x
+    var = jnp.maximum((1.0 - a_prev) / (1.0 - a) * beta, 1e-20)
+    return mean + jnp.where(a_prev < 1.0, jnp.sqrt(var), 0.0) * z
+
+
+@partial(jax.jit, static_argnames=("n", "steps", "resolution"))
+def ddpm_sample(unet: UNet, schedule: NoiseSchedule, cond: Float[Array, "L D"], uncond: Float[Array, "L D"], *,
+                key: Array, n: int, steps: int = 250, guidance_scale: float = 4.0, resolution: int = 32
+                ) -> Float[Array, "n H W 3"]:
+    """``n`` ancestral DDPM samples in [-1, 1] with classifier-free guidance, on diffusers' "leading" timesteps
+    ``t_i = i · ⌊T/steps⌋`` (:func:`ddpm_step` at each; no noise is added at the last step)."""
+    abar = schedule.alphas_cumprod
+    T = abar.shape[0]
+    stride = T // steps
+    ts = jnp.arange(steps)[::-1] * stride
+    texts = jnp.concatenate([jnp.broadcast_to(cond, (n, *cond.shape)), jnp.broadcast_to(uncond, (n, *uncond.shape))])
+    k0, k_steps = jax.random.split(key)
+    x = jax.random.normal(k0, (n, resolution, resolution, 3))
+
+    def body(x, inp):
+        t, k = inp
+        a = abar[t]
+        a_prev = jnp.where(t - stride >= 0, abar[jnp.maximum(t - stride, 0)], 1.0)
+        out = unet(jnp.concatenate([x, x]), jnp.full((2 * n,), t, jnp.float32), texts)[..., :3]
+        e_c, e_u = out[:n], out[n:]
+        return ddpm_step(x, e_u + guidance_scale * (e_c - e_u), a, a_prev, jax.random.normal(k, x.shape)), None
+
+    x, _ = jax.lax.scan(body, x, (ts, jax.random.split(k_steps, steps)))
+    return x
+
+
 def save_snapshot(folder: str | os.PathLike, unet: UNet, t5: T5Encoder, scheduler: dict[str, Any]) -> Path:
     """Write a DeepFloyd-IF-style pipeline root: ``unet/``, ``scheduler/``, ``text_encoder/``, ``tokenizer/``."""
     root = Path(folder)
