@@ -391,19 +391,24 @@ class UNetModule(nn.Module):
             h, block_skips = DownBlock(c, i, name=f"down_blocks_{i}")(h, emb, text, sharing)
             skips.extend(block_skips)
             if stop == ("down", i):
-                h, skips, emb, text, sharing = h[:half], [s[:half] for s in skips], emb[:half], text[:half], None
+                h, (skips, emb, text, sharing) = h[:half], _target_half(half, skips, emb, text)
         h = MidBlock(c, 0, name="mid_block")(h, emb, text, sharing)
         if stop == ("mid", 0):
-            h, skips, emb, text, sharing = h[:half], [s[:half] for s in skips], emb[:half], text[:half], None
+            h, (skips, emb, text, sharing) = h[:half], _target_half(half, skips, emb, text)
         for i in range(c.num_levels):
             n_res = c.layers_per_block[c.num_levels - 1 - i] + 1
             block_skips, skips = skips[-n_res:], skips[:-n_res]
             last = stop == ("up", i)
             h = UpBlock(c, i, name=f"up_blocks_{i}")(h, block_skips[::-1], emb, text, sharing, half if last else None)
             if last:
-                skips, emb, text, sharing = [s[:half] for s in skips], emb[:half], text[:half], None
+                skips, emb, text, sharing = _target_half(half, skips, emb, text)
         h = _ACT[c.act_fn](_group_norm(c.norm_num_groups, c.norm_eps, "conv_norm_out")(h))
         return _conv(c.out_channels, c.conv_out_kernel, "conv_out")(h)
+
+
+def _target_half(half: int, skips: list, emb: Array, text: Array) -> tuple[list, Array, Array, None]:
+    """The skips, embedding and text states of the target half only, and no more sharing."""
+    return [s[:half] for s in skips], emb[:half], text[:half], None
 
 
 def _reference_stop(config: UNetConfig, sharing: Sharing) -> tuple:

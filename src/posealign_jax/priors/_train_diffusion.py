@@ -152,6 +152,21 @@ def diffusion_loss(unet_cfg: UNetConfig, t5_cfg: T5Config, params: Any, batch: d
     return loss, {}
 
 
+def _sampling_setup(unet: UNet, schedule: NoiseSchedule, cond, uncond, *, n: int, steps: int, guidance_scale):
+    """What both samplers share: ᾱ, the stride and descending "leading" timesteps ``i · ⌊T/steps⌋``, and the
+    classifier-free-guided ε ``ε_u + s (ε_c − ε_u)`` of ``n`` images at one timestep (one doubled batch)."""
+    abar = schedule.alphas_cumprod
+    stride = abar.shape[0] // steps
+    ts = jnp.arange(steps)[::-1] * stride
+    texts = jnp.concatenate([jnp.broadcast_to(cond, (n, *cond.shape)), jnp.broadcast_to(uncond, (n, *uncond.shape))])
+
+    def guided(x, t):
+        out = unet(jnp.concatenate([x, x]), jnp.full((2 * n,), t, jnp.float32), texts)[..., :3]
+        return out[n:] + guidance_scale * (out[:n] - out[n:])
+
+    return abar, stride, ts, guided
+
+
 @partial(jax.jit, static_argnames=("n", "steps", "resolution"))
 def ddim_sample(unet: UNet, schedule: NoiseSchedule, cond: Float[Array, "L D"], uncond: Float[Array, "L D"], *,
                 key: Array, n: int, steps: int = 50, guidance_scale: float = 4.0, resolution: int = 32
@@ -161,19 +176,13 @@ def ddim_sample(unet: UNet, schedule: NoiseSchedule, cond: Float[Array, "L D"], 
     Follows diffusers' ``DDIMScheduler`` (η = 0, ``clip_sample``, ``set_alpha_to_one``): "leading" timesteps
     ``t_i = i · ⌊T/steps⌋``; ``x0 = clip((x − √(1−ᾱ) ε)/√ᾱ)``, ``x ← √ᾱ_prev x0 + √(1−ᾱ_prev) ε`` (the guided ε).
     """
-    abar = schedule.alphas_cumprod
-    T = abar.shape[0]
-    stride = T // steps
-    ts = jnp.arange(steps)[::-1] * stride
-    texts = jnp.concatenate([jnp.broadcast_to(cond, (n, *cond.shape)), jnp.broadcast_to(uncond, (n, *uncond.shape))])
+    abar, stride, ts, guided = _sampling_setup(unet, schedule, cond, uncond, n=n, steps=steps, guidance_scale=guidance_scale)
     x = jax.random.normal(key, (n, resolution, resolution, 3))
 
     def body(x, t):
         a = abar[t]
         a_prev = jnp.where(t - stride >= 0, abar[jnp.maximum(t - stride, 0)], 1.0)
-        out = unet(jnp.concatenate([x, x]), jnp.full((2 * n,), t, jnp.float32), texts)[..., :3]
-        e_c, e_u = out[:n], out[n:]
-        e = e_u + guidance_scale * (e_c - e_u)
+        e = guided(x, t)
         x0 = jnp.clip((x - jnp.sqrt(1.0 - a) * e) / jnp.sqrt(a), -1.0, 1.0)
         return jnp.sqrt(a_prev) * x0 + jnp.sqrt(1.0 - a_prev) * e, None
 
@@ -198,11 +207,7 @@ def ddpm_sample(unet: UNet, schedule: NoiseSchedule, cond: Float[Array, "L D"], 
                 ) -> Float[Array, "n H W 3"]:
     """``n`` ancestral DDPM samples in [-1, 1] with classifier-free guidance, on diffusers' "leading" timesteps
     ``t_i = i · ⌊T/steps⌋`` (:func:`ddpm_step` at each; no noise is added at the last step)."""
-    abar = schedule.alphas_cumprod
-    T = abar.shape[0]
-    stride = T // steps
-    ts = jnp.arange(steps)[::-1] * stride
-    texts = jnp.concatenate([jnp.broadcast_to(cond, (n, *cond.shape)), jnp.broadcast_to(uncond, (n, *uncond.shape))])
+    abar, stride, ts, guided = _sampling_setup(unet, schedule, cond, uncond, n=n, steps=steps, guidance_scale=guidance_scale)
     k0, k_steps = jax.random.split(key)
     x = jax.random.normal(k0, (n, resolution, resolution, 3))
 
@@ -210,9 +215,7 @@ def ddpm_sample(unet: UNet, schedule: NoiseSchedule, cond: Float[Array, "L D"], 
         t, k = inp
         a = abar[t]
         a_prev = jnp.where(t - stride >= 0, abar[jnp.maximum(t - stride, 0)], 1.0)
-        out = unet(jnp.concatenate([x, x]), jnp.full((2 * n,), t, jnp.float32), texts)[..., :3]
-        e_c, e_u = out[:n], out[n:]
-        return ddpm_step(x, e_u + guidance_scale * (e_c - e_u), a, a_prev, jax.random.normal(k, x.shape)), None
+        return ddpm_step(x, guided(x, t), a, a_prev, jax.random.normal(k, x.shape)), None
 
     x, _ = jax.lax.scan(body, x, (ts, jax.random.split(k_steps, steps)))
     return x
