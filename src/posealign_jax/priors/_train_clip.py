@@ -88,16 +88,18 @@ def _unit(x: Float[Array, "B P"]) -> Float[Array, "B P"]:
     return x / jnp.sqrt(jnp.sum(x * x, axis=-1, keepdims=True) + 1e-12)
 
 
+def _multi_positive_ce(logits: Float[Array, "B C"], row_labels: Array, col_labels: Array) -> Float[Array, ""]:
+    """Mean cross-entropy of each row's softmax against the uniform distribution over its same-label columns."""
+    same = (row_labels[:, None] == col_labels[None, :]).astype(jnp.float32)
+    return -jnp.sum(same / same.sum(axis=1, keepdims=True) * jax.nn.log_softmax(logits, axis=1), axis=1).mean()
+
+
 def contrastive_loss(img: Float[Array, "B P"], txt: Float[Array, "B P"], logit_scale: Float[Array, ""],
                      labels: Array) -> Float[Array, ""]:
     """Symmetric InfoNCE over the batch; pairs with equal ``labels`` (species) all count as positives."""
     scale = jnp.exp(jnp.minimum(logit_scale, math.log(100.0)))
     logits = scale * _unit(img) @ _unit(txt).T
-    same = (labels[:, None] == labels[None, :]).astype(jnp.float32)
-    target = same / same.sum(axis=1, keepdims=True)
-    li = -jnp.sum(target * jax.nn.log_softmax(logits, axis=1), axis=1).mean()
-    lt = -jnp.sum(target.T * jax.nn.log_softmax(logits.T, axis=1), axis=1).mean()
-    return 0.5 * (li + lt)
+    return 0.5 * (_multi_positive_ce(logits, labels, labels) + _multi_positive_ce(logits.T, labels, labels))
 
 
 def caption_set_loss(img: Float[Array, "B P"], txt: Float[Array, "B P"], captions: Float[Array, "C P"],
@@ -105,12 +107,8 @@ def caption_set_loss(img: Float[Array, "B P"], txt: Float[Array, "B P"], caption
     """InfoNCE with every caption of the world as the image→text candidates (same species: positives), and the
     batch's images as the text→image candidates, as in :func:`contrastive_loss`."""
     scale = jnp.exp(jnp.minimum(logit_scale, math.log(100.0)))
-    logits_i = scale * _unit(img) @ _unit(captions).T
-    same_i = (labels[:, None] == caption_labels[None, :]).astype(jnp.float32)
-    li = -jnp.sum(same_i / same_i.sum(axis=1, keepdims=True) * jax.nn.log_softmax(logits_i, axis=1), axis=1).mean()
-    logits_t = scale * _unit(txt) @ _unit(img).T
-    same_t = (labels[:, None] == labels[None, :]).astype(jnp.float32)
-    lt = -jnp.sum(same_t / same_t.sum(axis=1, keepdims=True) * jax.nn.log_softmax(logits_t, axis=1), axis=1).mean()
+    li = _multi_positive_ce(scale * _unit(img) @ _unit(captions).T, labels, caption_labels)
+    lt = _multi_positive_ce(scale * _unit(txt) @ _unit(img).T, labels, labels)
     return 0.5 * (li + lt)
 
 
