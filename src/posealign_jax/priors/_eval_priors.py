@@ -3,9 +3,9 @@
 Metrics, all on ``world.HELD_OUT`` individuals (never trained on):
   * evaluator: single-view species and pose accuracy (and the 8-view vote) on white renders;
   * tiny CLIP: zero-shot species top-1 of single renders (random backgrounds; template-ensembled texts);
-  * tiny IF: DDIM (or ancestral DDPM: ``sampler``) samples with CFG for each species prompt (``"a giraffe, a 3d rendering"``…), judged by the
-    evaluator — the fraction judged the prompted species, and for the biased species (only standing in the priors'
-    data) the fraction judged standing.
+  * tiny IF: DDIM (or ancestral DDPM: ``sampler``) samples with CFG for each species prompt
+    (``"a giraffe, a 3d rendering"``…), judged by the evaluator — the fraction judged the prompted species, and for
+    the biased species (only standing in the priors' data) the fraction judged standing.
 A component whose run folder is absent is reported as not measured; shipping needs all three.
 """
 
