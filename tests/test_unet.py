@@ -254,7 +254,7 @@ def test_chunked_long_attention_equals_the_full_softmax():
     rng = np.random.default_rng(0)
     q, k, v = (jnp.asarray(rng.standard_normal(shape), jnp.float32) for shape in ((2, 2, 1024, 8), (2, 2, 1040, 8), (2, 2, 1040, 8)))
     bias = jnp.concatenate([jnp.zeros(1040 - 1024), jnp.full(1024, -jnp.inf)])  # reference columns switched off
-    assert _query_chunk(1024, 1040) == 128 and _query_chunk(64, 71) is None
+    assert _query_chunk(1024, 1040) == 256 and _query_chunk(1024, 2064) == 128 and _query_chunk(64, 71) is None
     for b in (None, jnp.asarray(rng.standard_normal(1040), jnp.float32), bias):
         full = _softmax_attention(q, k, v, scale=0.3, bias=b, chunk=1024)
         for chunk in (None, 64):
@@ -520,8 +520,15 @@ def test_sharing_disabled_equals_no_reference(shared, sharing):
 
 @pytest.mark.parametrize(
     ("sharing", "stop"),
-    [(Sharing(), ("up", 1)), (Sharing(layers=("down_blocks.2.attentions.0",)), ("down", 2)), (Sharing(layers=()), ("start",))],
-    ids=["all_layers", "down_only", "no_layers"],
+    [
+        (Sharing(), (("up", 1), "up_blocks.1.attentions.1")),
+        (Sharing(layers=("down_blocks.2.attentions.0",)), (("down", 2), "down_blocks.2.attentions.0")),
+        (Sharing(layers=("mid_block.attentions.0",)), (("mid", 0), "mid_block.attentions.0")),
+        # the last shared layer inside an up block: its later layer runs on the target half and its skip
+        (Sharing(layers=("down_blocks.1.attentions.0", "up_blocks.0.attentions.0")), (("up", 0), "up_blocks.0.attentions.0")),
+        (Sharing(layers=()), ("start", None)),
+    ],
+    ids=["all_layers", "down_only", "mid_only", "inside_up_block", "no_layers"],
 )
 def test_target_only_forward_drops_the_reference_after_its_last_shared_layer(shared, sharing, stop):
     # without return_reference the reference half stops at the last layer that shares; the target is unchanged
@@ -533,7 +540,7 @@ def test_target_only_forward_drops_the_reference_after_its_last_shared_layer(sha
     alone = jit_shared_target(case.unet, *case.target, case.reference, sharing)
     assert alone.shape == both.shape
     assert rel_err(alone, both) <= 10 * SAME_RTOL
-    if stop != ("start",):
+    if stop != ("start", None):
         assert rel_err(alone, case.plain) > 1e-4  # it did share
 
 

@@ -95,8 +95,8 @@ def adain(
     return ((xf - mu_x) * (sd_r / sd_x) + mu_r).astype(x.dtype)
 
 
-#: Query chunk target for long attention: a chunk's float32 scores (chunk × keys) stay within about 1 MiB.
-_CHUNK_SCORES = 1 << 18
+#: Query chunk target for long attention: a chunk's float32 scores (chunk × keys) stay within about 2 MiB.
+_CHUNK_SCORES = 1 << 19
 #: Attention with fewer score entries per (batch, head) than this runs unchunked.
 _CHUNK_MIN_SCORES = 1 << 18
 
@@ -145,23 +145,20 @@ def _softmax_attention(
     assert n % chunk == 0, f"query chunk {chunk} must divide the {n} queries"
     qs = q.reshape(b * h, n // chunk, chunk, d)
 
-    # A ones column on v makes the product with the exponentials give the softmax denominator too, so each
-    # exponential is computed once (a separate sum would recompute it in its own fusion).
-    v1 = jnp.concatenate([v, jnp.ones((*v.shape[:-1], 1), v.dtype)], axis=-1).reshape(b * h, m, d + 1)
-
     def one_chunk(qc, kh, vh):
         scores = jnp.einsum("nd,md->nm", qc, kh).astype(jnp.float32)
         if bias is not None:
             scores = scores + bias
-        e = jnp.exp(scores - jax.lax.stop_gradient(scores.max(axis=-1, keepdims=True))).astype(vh.dtype)
-        o = e @ vh
-        return o[:, :d] / o[:, d:]
+        e = jnp.exp(scores - jax.lax.stop_gradient(scores.max(axis=-1, keepdims=True)))
+        # the denominator as its own reduction over e (a ones column on v instead makes the product's width d + 1,
+        # which measured 10-15 % slower on XLA:CPU at d = 32 and 64)
+        return (e.astype(vh.dtype) @ vh) / e.sum(axis=-1, keepdims=True).astype(vh.dtype)
 
     def one_head(args):
         qh, kh, vh = args
         return jax.lax.map(lambda qc: one_chunk(qc, kh, vh), qh)
 
-    out = jax.lax.map(one_head, (qs, k.reshape(b * h, m, d), v1))
+    out = jax.lax.map(one_head, (qs, k.reshape(b * h, m, d), v.reshape(b * h, m, d)))
     return out.reshape(b, h, n, d)
 
 

@@ -150,6 +150,8 @@ class AddedKVAttention(nn.Module):
 
     With ``sharing`` given the batch is ``[target; reference]`` (two equal halves): the reference half attends as
     usual, the target half as in ``shared_added_kv_attention`` when ``sharing.shares(layer, level)``.
+    ``drop_reference`` (a sharing layer only): return the target half alone; the reference's own attention output
+    is then not computed (its queries, keys and values still are: the target needs them).
     """
 
     heads: int
@@ -161,8 +163,12 @@ class AddedKVAttention(nn.Module):
 
     @nn.compact
     def __call__(
-        self, x: Float[Array, "B H W C"], text: Float[Array, "B L D"], sharing: Sharing | None = None
-    ) -> Float[Array, "B H W C"]:
+        self,
+        x: Float[Array, "B H W C"],
+        text: Float[Array, "B L D"],
+        sharing: Sharing | None = None,
+        drop_reference: bool = False,
+    ) -> Float[Array, "B2 H W C"]:
         b, hgt, wid, c = x.shape
         inner = self.heads * self.dim_head
         h = _group_norm(self.groups, 1e-5, "group_norm")(x).reshape(b, hgt * wid, c)
@@ -183,9 +189,13 @@ class AddedKVAttention(nn.Module):
             out_t = shared_added_kv_attention(
                 q[:n], k_txt[:n], v_txt[:n], k[:n], v[:n], q[n:], k[n:], v[n:], scale=scale, sharing=sharing
             )
-            out_r = added_kv_attention(q[n:], k_txt[n:], v_txt[n:], k[n:], v[n:], scale=scale)
-            out = jnp.concatenate([out_t, out_r], axis=0)
+            if drop_reference:
+                out, x, b = out_t, x[:n], n
+            else:
+                out_r = added_kv_attention(q[n:], k_txt[n:], v_txt[n:], k[n:], v[n:], scale=scale)
+                out = jnp.concatenate([out_t, out_r], axis=0)
         else:
+            assert not drop_reference, f"{self.layer}: drop_reference needs a layer that shares"
             out = added_kv_attention(q, k_txt, v_txt, k, v, scale=scale)
         out = out.transpose(0, 2, 1, 3).reshape(b, hgt * wid, inner)
         out = nn.Dense(c, name="to_out_0")(out)
@@ -230,8 +240,14 @@ class DownBlock(_BlockBase):
 
     @nn.compact
     def __call__(
-        self, h: Float[Array, "B H W Ci"], temb: Float[Array, "B T"], text: Float[Array, "B L D"], sharing: Sharing | None
+        self,
+        h: Float[Array, "B H W Ci"],
+        temb: Float[Array, "B T"],
+        text: Float[Array, "B L D"],
+        sharing: Sharing | None,
+        drop_after: str | None = None,
     ) -> tuple[Float[Array, "B H2 W2 Co"], list[Float[Array, "B _ _ Co"]]]:
+        """``drop_after``: the path of the attention layer after which only the target half goes on."""
         c, i = self.config, self.index
         out_ch = c.block_out_channels[i]
         with_attn = c.down_block_types[i] == "SimpleCrossAttnDownBlock2D"
@@ -240,7 +256,10 @@ class DownBlock(_BlockBase):
             h = self.resnet(out_ch, f"resnets_{j}")(h, temb)
             if with_attn:
                 path = f"down_blocks.{i}.attentions.{j}"
-                h = self.attention(out_ch, c.attention_head_dim[i], path, i, f"attentions_{j}")(h, text, sharing)
+                drop = path == drop_after
+                h = self.attention(out_ch, c.attention_head_dim[i], path, i, f"attentions_{j}")(h, text, sharing, drop)
+                if drop:
+                    temb, text, sharing = temb[: h.shape[0]], text[: h.shape[0]], None
             skips.append(h)
         if i < c.num_levels - 1:
             h = self.resnet(out_ch, "downsamplers_0", down=True)(h, temb)
@@ -253,14 +272,21 @@ class MidBlock(_BlockBase):
 
     @nn.compact
     def __call__(
-        self, h: Float[Array, "B H W C"], temb: Float[Array, "B T"], text: Float[Array, "B L D"], sharing: Sharing | None
-    ) -> Float[Array, "B H W C"]:
+        self,
+        h: Float[Array, "B H W C"],
+        temb: Float[Array, "B T"],
+        text: Float[Array, "B L D"],
+        sharing: Sharing | None,
+        drop_after: str | None = None,
+    ) -> Float[Array, "B2 H W C"]:
+        """``drop_after``: ``"mid_block.attentions.0"`` to go on with the target half only after the attention."""
         c = self.config
         ch, level = c.block_out_channels[-1], c.num_levels - 1
         scale = c.mid_block_scale_factor
         h = self.resnet(ch, "resnets_0", output_scale_factor=scale)(h, temb)
-        h = self.attention(ch, c.attention_head_dim[-1], "mid_block.attentions.0", level, "attentions_0")(h, text, sharing)
-        return self.resnet(ch, "resnets_1", output_scale_factor=scale)(h, temb)
+        path = "mid_block.attentions.0"
+        h = self.attention(ch, c.attention_head_dim[-1], path, level, "attentions_0")(h, text, sharing, path == drop_after)
+        return self.resnet(ch, "resnets_1", output_scale_factor=scale)(h, temb[: h.shape[0]])
 
 
 class UpBlock(_BlockBase):
@@ -274,22 +300,23 @@ class UpBlock(_BlockBase):
         temb: Float[Array, "B T"],
         text: Float[Array, "B L D"],
         sharing: Sharing | None,
-        keep: int | None = None,
-    ) -> Float[Array, "B H2 W2 Co"]:
-        """``keep``: after the last resnet/attention layer (before the upsampler) keep only the first ``keep`` items."""
+        drop_after: str | None = None,
+    ) -> Float[Array, "B2 H2 W2 Co"]:
+        """``drop_after``: the path of the attention layer after which only the target half goes on."""
         c, i = self.config, self.index
         n = c.num_levels
         out_ch = c.block_out_channels[n - 1 - i]
         with_attn = c.up_block_types[i] == "SimpleCrossAttnUpBlock2D"
         head_dim = c.attention_head_dim[i]  # diffusers indexes this list unreversed in the up path
         for j, skip in enumerate(skips):
-            h = jnp.concatenate([h, skip], axis=-1)
+            h = jnp.concatenate([h, skip[: h.shape[0]]], axis=-1)
             h = self.resnet(out_ch, f"resnets_{j}")(h, temb)
             if with_attn:
                 path = f"up_blocks.{i}.attentions.{j}"
-                h = self.attention(out_ch, head_dim, path, n - 1 - i, f"attentions_{j}")(h, text, sharing)
-        if keep is not None:
-            h, temb = h[:keep], temb[:keep]
+                drop = path == drop_after
+                h = self.attention(out_ch, head_dim, path, n - 1 - i, f"attentions_{j}")(h, text, sharing, drop)
+                if drop:
+                    temb, text, sharing = temb[: h.shape[0]], text[: h.shape[0]], None
         if i < n - 1:
             h = self.resnet(out_ch, "upsamplers_0", up=True)(h, temb)
         return h
@@ -370,8 +397,9 @@ class UNetModule(nn.Module):
         dtype = x.dtype
         stop = _reference_stop(c, sharing) if target_only and sharing is not None else None
         half = x.shape[0] // 2
-        if stop == ("start",):  # no layer shares: the reference cannot change the target at all
+        if stop == ("start", None):  # no layer shares: the reference cannot change the target at all
             x, t, text, sharing = x[:half], t[:half], text[:half], None
+        drop = stop[1] if stop is not None else None
         if c.center_input_sample:
             x = 2 * x - 1.0
         t_emb = timestep_embedding(
@@ -388,37 +416,41 @@ class UNetModule(nn.Module):
         h = _conv(c.block_out_channels[0], c.conv_in_kernel, "conv_in")(x)
         skips = [h]
         for i in range(c.num_levels):
-            h, block_skips = DownBlock(c, i, name=f"down_blocks_{i}")(h, emb, text, sharing)
+            here = stop is not None and stop[0] == ("down", i)
+            h, block_skips = DownBlock(c, i, name=f"down_blocks_{i}")(h, emb, text, sharing, drop if here else None)
             skips.extend(block_skips)
-            if stop == ("down", i):
-                h, (skips, emb, text, sharing) = h[:half], _target_half(half, skips, emb, text)
-        h = MidBlock(c, 0, name="mid_block")(h, emb, text, sharing)
-        if stop == ("mid", 0):
-            h, (skips, emb, text, sharing) = h[:half], _target_half(half, skips, emb, text)
+            if here:
+                skips, emb, text, sharing = _target_half(half, skips, emb, text)
+        here = stop is not None and stop[0] == ("mid", 0)
+        h = MidBlock(c, 0, name="mid_block")(h, emb, text, sharing, drop if here else None)
+        if here:
+            skips, emb, text, sharing = _target_half(half, skips, emb, text)
         for i in range(c.num_levels):
             n_res = c.layers_per_block[c.num_levels - 1 - i] + 1
             block_skips, skips = skips[-n_res:], skips[:-n_res]
-            last = stop == ("up", i)
-            h = UpBlock(c, i, name=f"up_blocks_{i}")(h, block_skips[::-1], emb, text, sharing, half if last else None)
-            if last:
+            here = stop is not None and stop[0] == ("up", i)
+            h = UpBlock(c, i, name=f"up_blocks_{i}")(h, block_skips[::-1], emb, text, sharing, drop if here else None)
+            if here:
                 skips, emb, text, sharing = _target_half(half, skips, emb, text)
         h = _ACT[c.act_fn](_group_norm(c.norm_num_groups, c.norm_eps, "conv_norm_out")(h))
         return _conv(c.out_channels, c.conv_out_kernel, "conv_out")(h)
 
 
 def _target_half(half: int, skips: list, emb: Array, text: Array) -> tuple[list, Array, Array, None]:
-    """The skips, embedding and text states of the target half only, and no more sharing."""
+    """The skips, embedding and text states of the target half only (those already halved stay), no more sharing."""
     return [s[:half] for s in skips], emb[:half], text[:half], None
 
 
 def _reference_stop(config: UNetConfig, sharing: Sharing) -> tuple:
-    """The block whose last attention layer is the last one that shares (``("down", i)``, ``("mid", 0)`` or
-    ``("up", i)``), or ``("start",)`` when none shares: where a target-only forward drops the reference half."""
-    stop: tuple = ("start",)
+    """``(block, path)`` of the last attention layer that shares — block ``("down", i)``, ``("mid", 0)`` or
+    ``("up", i)`` — or ``("start", None)`` when none shares: where a target-only forward drops the reference half
+    (the reference's output at that layer is not computed; nothing after it can reach the target)."""
+    stop: tuple = ("start", None)
     for path, level in attention_layers(config):
         if sharing.shares(path, level):
             kind, _, rest = path.partition(".")
-            stop = ("mid", 0) if kind == "mid_block" else ("down" if kind == "down_blocks" else "up", int(rest.split(".")[0]))
+            block = ("mid", 0) if kind == "mid_block" else ("down" if kind == "down_blocks" else "up", int(rest.split(".")[0]))
+            stop = (block, path)
     return stop
 
 
