@@ -303,6 +303,48 @@ def test_bundle_round_trip_through_the_snapshot_loaders(tmp_path, tokenizers):
         priors.load(tmp_path / "nothing")
 
 
+def _other_t5_tokenizer():
+    """A SentencePiece model of another corpus (same special ids as the caption vocabulary's)."""
+    import io
+
+    import sentencepiece as spm
+
+    from posealign_jax.models._tokenizers import T5Tokenizer
+
+    buf = io.BytesIO()
+    spm.SentencePieceTrainer.train(sentence_iterator=iter(["a zebra on a hill", "two zebras", "an okapi"] * 50),
+                                   model_writer=buf, vocab_size=40, model_type="unigram", pad_id=0, eos_id=1, unk_id=2,
+                                   bos_id=-1, hard_vocab_limit=False, minloglevel=2)
+    return T5Tokenizer(model_proto=buf.getvalue(), max_length=32)
+
+
+def test_tiny_if_warm_starts_from_a_pipeline_root(tmp_path, tokenizers):
+    from posealign_jax.models import t5_from_config, unet_from_config
+    from posealign_jax.priors._training import adamw
+
+    unet, t5, _, _ = _random_bundle(tmp_path / "b", tokenizers)
+    _, tok = tokenizers
+    opt = adamw(learning_rate=1e-3, steps=2, warmup=1, weight_decay=0.0)
+
+    def fresh(config):
+        params = {"unet": unet_from_config(td.unet_config(config, resolution=RES), key=jax.random.PRNGKey(5)).params,
+                  "text_encoder": t5_from_config(td.t5_config(config, vocab_size=int(tok._sp.GetPieceSize())),
+                                                 key=jax.random.PRNGKey(6)).params}
+        return init_state(params, opt, key=jax.random.PRNGKey(7))
+
+    got = td.warm_start(tmp_path / "b", fresh(TINY_IF), tok)
+    for a, b in ((unet.params, got["unet"]), (t5.params, got["text_encoder"])):
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    wider = dataclasses.replace(TINY_IF, block_out_channels=(16, 48))
+    with pytest.raises(ValueError, match=r"another architecture.*down_blocks_1"):
+        td.warm_start(tmp_path / "b", fresh(wider), tok)
+    with pytest.raises(ValueError, match="not the caption vocabulary"):
+        td.warm_start(tmp_path / "b", fresh(TINY_IF), _other_t5_tokenizer())
+    with pytest.raises(ValueError, match="neither a tiny-IF run folder"):
+        td.warm_start(tmp_path / "b" / "clip", fresh(TINY_IF), tok)
+
+
 def test_evaluator_save_load(tmp_path):
     ev = init_evaluator(EvaluatorConfig(widths=(8,), hidden=8, resolution=RES), key=jax.random.PRNGKey(0))
     save_evaluator(tmp_path, ev)

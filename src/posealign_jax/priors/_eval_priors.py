@@ -42,8 +42,9 @@ class EvalPriorsConfig:
     Attributes:
       evaluator_run, clip_run, if_run: the training run folders (``experiments/train_*.py --out``).
       held_out_white, held_out_random: HELD_OUT datasets (``make_datasets.py``).
-      samples_per_species, sample_steps, guidance_scale, seed, sampler: the IF samples (CFG; ``"ddim"``, η = 0, or
-        ``"ddpm"``, ancestral).
+      samples_per_species, sample_steps, guidance_scale, seed, sampler: the IF samples (CFG; ``"ddpm"``, ancestral,
+        or ``"ddim"``, η = 0). The defaults are the shipped bundle's protocol (DDPM, 100 steps, CFG 7.5: the best of
+        the guidance sweep in experiments/RESULTS.md).
       ship: write the bundle (``bundle``) with its MANIFEST; needs all three runs.
       smoke, smoke_images: a small held-out image set written with the bundle, whose metrics (:func:`smoke_metrics`)
         the MANIFEST records and the fast test suite reproduces from the shipped weights.
@@ -58,10 +59,10 @@ class EvalPriorsConfig:
     held_out_white: str = "experiments/_work/data/held_out_white"
     held_out_random: str = "experiments/_work/data/held_out_random"
     samples_per_species: int = 32
-    sample_steps: int = 50
-    guidance_scale: float = 4.0
+    sample_steps: int = 100
+    guidance_scale: float = 7.5
     seed: int = 0
-    sampler: str = "ddim"
+    sampler: str = "ddpm"
     ship: bool = False
     bundle: str = "src/posealign_jax/priors/weights/tiny"
     smoke: str = "tests/data/tiny_smoke.npz"

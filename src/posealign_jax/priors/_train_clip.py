@@ -28,7 +28,7 @@ from ..models import CLIP, CLIPConfig, CLIPTextConfig, CLIPTokenizer, CLIPVision
 from ..models._tokenizers import load_clip_tokenizer
 from . import world
 from ._cli import write_json
-from ._training import adamw, augment, batch_indices, init_state, make_train_step, train_loop, warm_start_params
+from ._training import adamw, augment, balanced_indices, batch_indices, init_state, make_train_step, train_loop, warm_start_params
 from ._vocab import build_clip_tokenizer
 
 TOKENIZER = "tokenizer"  # the run folder's own tokeniser, written before the first step
@@ -127,13 +127,6 @@ def clip_loss_fn(clip: CLIP, params: Any, batch: dict, key: Array) -> tuple[Arra
     else:
         loss = contrastive_loss(img, txt, params["logit_scale"], batch["species"])
     return loss, {"logit_scale": jnp.exp(params["logit_scale"])}
-
-
-def balanced_indices(species: np.ndarray, batch_size: int, step: int, *, seed: int) -> np.ndarray:
-    """Batch ``step`` drawn with replacement, every species equally likely (seeded per step: resumable)."""
-    counts = np.bincount(species)
-    weights = 1.0 / counts[species]
-    return np.random.default_rng([seed, 7, step]).choice(len(species), size=batch_size, p=weights / weights.sum())
 
 
 def species_text_features(clip: CLIP, *, species: tuple[str, ...] = world.SPECIES) -> Float[Array, "S P"]:

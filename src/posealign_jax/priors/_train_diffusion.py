@@ -29,7 +29,17 @@ from ..guidance import NoiseSchedule, schedule_from_config
 from ..models import T5Config, T5Encoder, UNet, UNetConfig, save_t5, save_unet, t5_from_config, unet_from_config
 from ..models._t5 import T5EncoderModule
 from ._cli import write_json
-from ._training import adamw, batch_indices, init_state, make_train_step, train_loop, warm_start_params
+from ._training import (
+    CHECKPOINT,
+    TrainState,
+    adamw,
+    balanced_indices,
+    batch_indices,
+    init_state,
+    make_train_step,
+    train_loop,
+    warm_start_params,
+)
 from ._vocab import build_t5_tokenizer
 
 DIFFUSERS_VERSION = "0.43.0"
@@ -46,9 +56,14 @@ class DiffusionTrainConfig:
       num_train_timesteps, beta_schedule: the noise schedule. caption_dropout: P(caption → "").
       steps, batch_size, learning_rate, warmup, weight_decay: AdamW with warm-up and cosine decay.
       seed: initialisation, batch order, noise, timesteps and dropout.
-      init_from: optional run folder of an earlier tiny-IF run with the same architecture: its checkpoint's
-        parameters replace the random initialisation (warm start; the optimiser, schedule and batch order
-        start afresh). Part of the fingerprint, so a resume needs the same value.
+      init_from: optional warm start with the same architecture: an earlier tiny-IF run folder (its
+        checkpoint's parameters) or a pipeline root / tiny-priors bundle (``unet/``, ``text_encoder/``,
+        ``tokenizer/``, e.g. the shipped ``priors/weights/tiny``). Its parameters replace the random
+        initialisation; the optimiser, schedule and batch order start afresh. Part of the fingerprint, so a resume
+        needs the same value.
+      balance_species: batches drawn with every species equally likely (with replacement, seeded per step)
+        instead of epochs over the images. The world's bias leaves giraffes and horses a third of the images of
+        the other species (one pose of three); this evens the species without changing which poses are seen.
     """
 
     data: str = "experiments/_work/data/prior_white"
@@ -73,6 +88,7 @@ class DiffusionTrainConfig:
     checkpoint_every: int = 250
     log_every: int = 10
     init_from: str = ""
+    balance_species: bool = False
 
 
 def unet_config(config: DiffusionTrainConfig, *, resolution: int) -> UNetConfig:
@@ -259,14 +275,18 @@ def run(config: DiffusionTrainConfig, out_dir: str | os.PathLike, *, resume: boo
                    caption_dropout=config.caption_dropout, empty_ids=jnp.asarray(e_ids[0]), empty_mask=jnp.asarray(e_mask[0]))
     step = make_train_step(loss, optimizer)
     n = len(images)
+    train_species = np.asarray(train["species"]).astype(np.int32) if config.balance_species else None
 
     def batch_fn(i: int) -> dict:
-        idx = batch_indices(n, config.batch_size, i, seed=config.seed)
+        if train_species is not None:
+            idx = balanced_indices(train_species, config.batch_size, i, seed=config.seed)
+        else:
+            idx = batch_indices(n, config.batch_size, i, seed=config.seed)
         return {"images": images[idx], "ids": uniq_ids[cap_index[idx]], "mask": uniq_mask[cap_index[idx]]}
 
     state = init_state(params, optimizer, key=k_loop)
     if config.init_from:
-        state = state._replace(params=warm_start_params(config.init_from, state))
+        state = state._replace(params=warm_start(config.init_from, state, tok))
     state, history = train_loop(step, state, batch_fn, steps=config.steps, out_dir=out, fingerprint=config,
                                 checkpoint_every=config.checkpoint_every, log_every=config.log_every, resume=resume,
                                 stop_after=stop_after, desc="tiny IF", progress=progress)
@@ -283,6 +303,38 @@ def run(config: DiffusionTrainConfig, out_dir: str | os.PathLike, *, resume: boo
     write_json(out / "metrics.json", result)
     write_json(out / "config.json", config)
     return result
+
+
+def warm_start(path: str | os.PathLike, like: TrainState, tokenizer) -> dict[str, Any]:
+    """``{"unet", "text_encoder"}`` parameters from a tiny-IF run folder or a pipeline root, shaped like ``like``.
+
+    A pipeline root (the shipped bundle, a run's ``snapshot/``) goes through the snapshot loaders; its tokenizer
+    must be the one this run builds, since the text encoder's embeddings are indexed by its pieces.
+
+    Raises:
+      ValueError: neither layout is there, the tokenizers differ, or the architectures differ (names the first
+        mismatched array).
+    """
+    from ..models import load_t5, load_unet
+
+    root = Path(path)
+    if (root / CHECKPOINT).is_dir():
+        return warm_start_params(root, like)
+    if not ((root / "unet").is_dir() and (root / "text_encoder").is_dir()):
+        raise ValueError(f"init_from {root}: neither a tiny-IF run folder ({CHECKPOINT}/) nor a pipeline root "
+                         "(unet/, text_encoder/, tokenizer/)")
+    unet, t5 = load_unet(root / "unet"), load_t5(root)
+    if t5.tokenizer is None or t5.tokenizer.model_proto != tokenizer.model_proto:
+        raise ValueError(f"init_from {root}: tokenizer/spiece.model is missing or is not the caption vocabulary "
+                         "this run builds; its text encoder cannot be warm-started")
+    params = {"unet": unet.params, "text_encoder": t5.params}
+    got = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(params)}
+    want = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(like.params)}
+    if got != want:
+        bad = sorted(set(got) ^ set(want)) or sorted(k for k in got if got[k] != want[k])
+        raise ValueError(f"init_from {root}: another architecture than this run's config (first mismatch: {bad[0]}"
+                         f" {got.get(bad[0])} vs {want.get(bad[0])})")
+    return jax.tree_util.tree_map(lambda a, b: jnp.asarray(a, jnp.asarray(b).dtype), params, like.params)
 
 
 def _tail_mean(history: list[dict], steps: int) -> float | None:

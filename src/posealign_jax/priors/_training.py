@@ -54,6 +54,13 @@ def batch_indices(n: int, batch_size: int, step: int, *, seed: int) -> np.ndarra
     return np.asarray(out, np.int64)
 
 
+def balanced_indices(species: np.ndarray, batch_size: int, step: int, *, seed: int) -> np.ndarray:
+    """Batch ``step`` drawn with replacement, every species equally likely (seeded per step: resumable)."""
+    counts = np.bincount(species)
+    weights = 1.0 / counts[species]
+    return np.random.default_rng([seed, 7, step]).choice(len(species), size=batch_size, p=weights / weights.sum())
+
+
 def _flat(tree: Any) -> dict[str, np.ndarray]:
     leaves = jax.tree_util.tree_flatten_with_path(tree)[0]
     return {jax.tree_util.keystr(p): np.asarray(jax.device_get(v)) for p, v in leaves}
