@@ -31,7 +31,7 @@ from posealign_jax.models import (
     unet_param_shapes,
     unet_state_dict,
 )
-from posealign_jax.models._attention import _query_chunk, _softmax_attention
+from posealign_jax.models._attention import _query_chunk, _softmax_attention, _two_set_attention
 from posealign_jax.models._checkpoint import read_safetensors, write_safetensors
 from posealign_jax.models._unet_blocks import timestep_embedding
 
@@ -259,6 +259,24 @@ def test_chunked_long_attention_equals_the_full_softmax():
         full = _softmax_attention(q, k, v, scale=0.3, bias=b, chunk=1024)
         for chunk in (None, 64):
             assert rel_err(_softmax_attention(q, k, v, scale=0.3, bias=b, chunk=chunk), full) <= 10 * SAME_RTOL
+
+
+def test_two_key_set_attention_equals_the_softmax_over_the_concatenated_keys():
+    # the shared attention's form: one softmax over [k1, k2] with a log-bias on k2's columns, never concatenated
+    rng = np.random.default_rng(1)
+    shapes = ((2, 2, 1024, 8), (2, 2, 1040, 8), (2, 2, 1040, 8), (2, 2, 1024, 8), (2, 2, 1024, 8))
+    q, k1, v1, k2, v2 = (jnp.asarray(rng.standard_normal(s), jnp.float32) for s in shapes)
+    keys, values = jnp.concatenate([k1, k2], axis=2), jnp.concatenate([v1, v2], axis=2)
+    assert _query_chunk(1024, 2064) == 128
+    for b in (0.0, -1.7, 2.5, -jnp.inf):
+        bias = jnp.concatenate([jnp.zeros(1040), jnp.full(1024, b)])
+        full = _softmax_attention(q, keys, values, scale=0.3, bias=bias, chunk=1024)
+        for chunk in (None, 1024, 64):
+            got = _two_set_attention(q, k1, v1, k2, v2, scale=0.3, log_bias=jnp.float32(b), chunk=chunk)
+            assert rel_err(got, full) <= 10 * SAME_RTOL, (b, chunk)
+    # -inf: exactly the attention over the first set alone
+    alone = _softmax_attention(q, k1, v1, scale=0.3, chunk=1024)
+    assert rel_err(_two_set_attention(q, k1, v1, k2, v2, scale=0.3, log_bias=jnp.float32(-jnp.inf)), alone) <= 10 * SAME_RTOL
 
 
 # --- completeness --------------------------------------------------------------------------------------------
