@@ -57,6 +57,14 @@ def test_schedule_bad_configs_are_named(tmp_path):
         schedule_from_config({"prediction_type": "sample"})
     with pytest.raises(ValueError, match="_class_name='EulerDiscreteScheduler'"):
         schedule_from_config({"_class_name": "EulerDiscreteScheduler"})
+    with pytest.raises(ValueError, match="thresholding must be true or false"):
+        schedule_from_config({"thresholding": "yes"})
+    with pytest.raises(ValueError, match="dynamic_thresholding_ratio must lie in"):
+        schedule_from_config({"thresholding": True, "dynamic_thresholding_ratio": 0.0})
+    with pytest.raises(ValueError, match="sample_max_value must be >= 1"):
+        schedule_from_config({"sample_max_value": 0.5})
+    with pytest.raises(ValueError, match="dynamic_thresholding_ratio must be a finite number"):
+        schedule_from_config({"dynamic_thresholding_ratio": None})
     with pytest.raises(ValueError, match="no scheduler_config.json"):
         load_schedule(tmp_path)
     (tmp_path / "scheduler_config.json").write_text("{not json")

@@ -165,11 +165,20 @@ class _LinearEps:
 jax.tree_util.register_pytree_node(_LinearEps, lambda m: ((m.w,), None), lambda _, c: _LinearEps(*c))
 
 
-def test_ddim_sampler_matches_diffusers():
+#: the x₀ limits the samplers follow: the bundle's (IF's dynamic thresholding), diffusers' default clipping, none
+X0_LIMITS = {
+    "thresholding": {},
+    "clip": {"thresholding": False},
+    "none": {"thresholding": False, "clip_sample": False},
+}
+
+
+@pytest.mark.parametrize("limit", list(X0_LIMITS))
+def test_ddim_sampler_matches_diffusers(limit):
     import torch
     from diffusers import DDIMScheduler
 
-    cfg = td.scheduler_config(td.DiffusionTrainConfig())
+    cfg = {**td.scheduler_config(td.DiffusionTrainConfig()), **X0_LIMITS[limit]}
     schedule = schedule_from_config(cfg)
     model = _LinearEps(jnp.float32(0.3))
     cond, uncond = jnp.full((3, 4), 0.2), jnp.zeros((3, 4))
@@ -202,12 +211,13 @@ def test_zero_shot_splits_trained_and_never_trained_pairs(batch_data, tokenizers
     assert "zero_shot_top1_trained_pairs" not in tc.zero_shot(clip, batch_data["images"], sp)
 
 
-def test_ddpm_sampler_matches_diffusers(monkeypatch):
+@pytest.mark.parametrize("limit", list(X0_LIMITS))
+def test_ddpm_sampler_matches_diffusers(monkeypatch, limit):
     import torch
     from diffusers import DDPMScheduler
     from diffusers.schedulers import scheduling_ddpm
 
-    cfg = td.scheduler_config(td.DiffusionTrainConfig())
+    cfg = {**td.scheduler_config(td.DiffusionTrainConfig()), **X0_LIMITS[limit]}
     schedule = schedule_from_config(cfg)
     model = _LinearEps(jnp.float32(0.3))
     cond, uncond = jnp.full((3, 4), 0.2), jnp.zeros((3, 4))
@@ -227,6 +237,10 @@ def test_ddpm_sampler_matches_diffusers(monkeypatch):
     np.testing.assert_allclose(ours, x.numpy(), rtol=1e-4, atol=1e-4)
     assert np.abs(ours - np.asarray(td.ddim_sample(model, schedule, cond, uncond, key=key, n=2, steps=steps,
                                                    guidance_scale=2.0, resolution=8))).max() > 1e-2  # not DDIM
+    if limit != "thresholding":  # the limit is active on this model: the bundle's thresholding samples differ
+        bundle = schedule_from_config(td.scheduler_config(td.DiffusionTrainConfig()))
+        other = td.ddpm_sample(model, bundle, cond, uncond, key=key, n=2, steps=steps, guidance_scale=2.0, resolution=8)
+        assert np.abs(ours - np.asarray(other)).max() > 1e-2
 
 
 def test_vote():

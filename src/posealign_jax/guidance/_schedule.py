@@ -5,7 +5,9 @@ Only what score distillation needs is kept: the cumulative products ``ᾱ_t = Π
 ``prediction_type`` (``"epsilon"`` for DeepFloyd-IF). The betas follow diffusers' ``DDPMScheduler`` /
 ``DDIMScheduler`` exactly (same float32 rounding): ``linear``, ``scaled_linear``, ``squaredcos_cap_v2``
 (the GLIDE cosine schedule, IF's), ``sigmoid`` or ``trained_betas``, optionally rescaled to zero terminal SNR.
-Sampling options (``clip_sample``, ``thresholding``, ``timestep_spacing``, …) do not enter SDS and are ignored.
+The predicted-x₀ limits of diffusers' samplers (``clip_sample`` / ``clip_sample_range`` and IF's dynamic
+``thresholding`` with ``dynamic_thresholding_ratio`` / ``sample_max_value``) are kept for the samplers
+(:func:`limit_x0`); they do not enter SDS. Other sampling options (``timestep_spacing``, …) are ignored.
 """
 
 from __future__ import annotations
@@ -31,7 +33,9 @@ PREDICTION_TYPES = ("epsilon", "v_prediction")
 SCHEDULER_CLASSES = ("DDPMScheduler", "DDIMScheduler")
 
 
-@partial(jax.tree_util.register_dataclass, data_fields=["alphas_cumprod"], meta_fields=["prediction_type", "variance_type"])
+@partial(jax.tree_util.register_dataclass, data_fields=["alphas_cumprod"],
+         meta_fields=["prediction_type", "variance_type", "clip_sample", "clip_sample_range", "thresholding",
+                      "dynamic_thresholding_ratio", "sample_max_value"])
 @dataclasses.dataclass(frozen=True)
 class NoiseSchedule:
     """A discrete diffusion schedule (a pytree; ``prediction_type`` and ``variance_type`` are static).
@@ -41,11 +45,18 @@ class NoiseSchedule:
       prediction_type: what the model predicts, ``"epsilon"`` or ``"v_prediction"``.
       variance_type: diffusers' ``variance_type`` (``"learned_range"`` for IF: the U-Net outputs ε and a
         variance interpolation, 2 × the image channels).
+      clip_sample, clip_sample_range, thresholding, dynamic_thresholding_ratio, sample_max_value: how a
+        sampler limits its predicted x₀ (diffusers' options and defaults; see :func:`limit_x0`).
     """
 
     alphas_cumprod: Float[Array, "T"]
     prediction_type: str = "epsilon"
     variance_type: str = "fixed_small"
+    clip_sample: bool = True
+    clip_sample_range: float = 1.0
+    thresholding: bool = False
+    dynamic_thresholding_ratio: float = 0.995
+    sample_max_value: float = 1.0
 
     @property
     def num_train_timesteps(self) -> int:
@@ -113,11 +124,39 @@ def schedule_from_config(config: Mapping[str, Any], *, where: str = "scheduler c
     if prediction not in PREDICTION_TYPES:
         raise ValueError(f"{where}: prediction_type={prediction!r} is not supported (supported: {', '.join(PREDICTION_TYPES)})")
     alphas_cumprod = np.cumprod(np.float32(1.0) - betas, dtype=np.float32)
+    limits = {}
+    for name, default, kind in (("clip_sample", True, bool), ("clip_sample_range", 1.0, float), ("thresholding", False, bool),
+                                ("dynamic_thresholding_ratio", 0.995, float), ("sample_max_value", 1.0, float)):
+        value = config.get(name, default)
+        if kind is bool and not isinstance(value, bool):
+            raise ValueError(f"{where}: {name} must be true or false, got {value!r}")
+        if kind is float and (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)):
+            raise ValueError(f"{where}: {name} must be a finite number, got {value!r}")
+        limits[name] = kind(value)
+    if not 0.0 < limits["dynamic_thresholding_ratio"] <= 1.0:
+        raise ValueError(f"{where}: dynamic_thresholding_ratio must lie in (0, 1], got {limits['dynamic_thresholding_ratio']!r}")
+    if limits["sample_max_value"] < 1.0 or limits["clip_sample_range"] <= 0.0:
+        raise ValueError(f"{where}: sample_max_value must be >= 1 and clip_sample_range > 0")
     return NoiseSchedule(
         alphas_cumprod=jnp.asarray(alphas_cumprod),
         prediction_type=prediction,
         variance_type=str(config.get("variance_type", "fixed_small")),
+        **limits,
     )
+
+
+def limit_x0(schedule: NoiseSchedule, x0: Float[Array, "n H W C"]) -> Float[Array, "n H W C"]:
+    """A sampler's predicted x₀ limited as diffusers' schedulers do: dynamic thresholding when ``thresholding``
+    (per image, ``s = clip(quantile(|x₀|, ratio), 1, sample_max_value)``, ``x₀ ← clip(x₀, −s, s) / s``, as
+    DeepFloyd-IF's stage-I scheduler does), else clipping to ``±clip_sample_range`` when ``clip_sample``."""
+    if schedule.thresholding:
+        flat = jnp.abs(x0.astype(jnp.float32)).reshape(x0.shape[0], -1)
+        s = jnp.clip(jnp.quantile(flat, schedule.dynamic_thresholding_ratio, axis=1), 1.0, schedule.sample_max_value)
+        s = s.reshape((-1,) + (1,) * (x0.ndim - 1)).astype(x0.dtype)
+        return jnp.clip(x0, -s, s) / s
+    if schedule.clip_sample:
+        return jnp.clip(x0, -schedule.clip_sample_range, schedule.clip_sample_range)
+    return x0
 
 
 def load_schedule(path: str | os.PathLike) -> NoiseSchedule:

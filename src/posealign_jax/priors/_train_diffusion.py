@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._types import Array, Float
-from ..guidance import NoiseSchedule, schedule_from_config
+from ..guidance import NoiseSchedule, limit_x0, schedule_from_config
 from ..models import T5Config, T5Encoder, UNet, UNetConfig, save_t5, save_unet, t5_from_config, unet_from_config
 from ..models._t5 import T5EncoderModule
 from ._cli import write_json
@@ -137,9 +137,10 @@ def scheduler_config(config: DiffusionTrainConfig) -> dict[str, Any]:
         "variance_type": "fixed_small",
         "clip_sample": True,
         "clip_sample_range": 1.0,
-        "thresholding": False,
-        "dynamic_thresholding_ratio": 0.995,
-        "sample_max_value": 1.0,
+        # DeepFloyd-IF stage I's own sampling limits (dynamic thresholding of the predicted x₀)
+        "thresholding": True,
+        "dynamic_thresholding_ratio": 0.95,
+        "sample_max_value": 1.5,
         "timestep_spacing": "leading",
         "steps_offset": 0,
         "rescale_betas_zero_snr": False,
@@ -189,8 +190,9 @@ def ddim_sample(unet: UNet, schedule: NoiseSchedule, cond: Float[Array, "L D"], 
                 ) -> Float[Array, "n H W 3"]:
     """``n`` DDIM (η = 0) samples in [-1, 1] with classifier-free guidance ``ε_u + s (ε_c − ε_u)``.
 
-    Follows diffusers' ``DDIMScheduler`` (η = 0, ``clip_sample``, ``set_alpha_to_one``): "leading" timesteps
-    ``t_i = i · ⌊T/steps⌋``; ``x0 = clip((x − √(1−ᾱ) ε)/√ᾱ)``, ``x ← √ᾱ_prev x0 + √(1−ᾱ_prev) ε`` (the guided ε).
+    Follows diffusers' ``DDIMScheduler`` (η = 0, ``set_alpha_to_one``): "leading" timesteps ``t_i = i · ⌊T/steps⌋``;
+    ``x0 = limit((x − √(1−ᾱ) ε)/√ᾱ)`` (the schedule's clipping or dynamic thresholding, :func:`limit_x0`),
+    ``x ← √ᾱ_prev x0 + √(1−ᾱ_prev) ε`` (the guided ε).
     """
     abar, stride, ts, guided = _sampling_setup(unet, schedule, cond, uncond, n=n, steps=steps, guidance_scale=guidance_scale)
     x = jax.random.normal(key, (n, resolution, resolution, 3))
@@ -199,19 +201,20 @@ def ddim_sample(unet: UNet, schedule: NoiseSchedule, cond: Float[Array, "L D"], 
         a = abar[t]
         a_prev = jnp.where(t - stride >= 0, abar[jnp.maximum(t - stride, 0)], 1.0)
         e = guided(x, t)
-        x0 = jnp.clip((x - jnp.sqrt(1.0 - a) * e) / jnp.sqrt(a), -1.0, 1.0)
+        x0 = limit_x0(schedule, (x - jnp.sqrt(1.0 - a) * e) / jnp.sqrt(a))
         return jnp.sqrt(a_prev) * x0 + jnp.sqrt(1.0 - a_prev) * e, None
 
     x, _ = jax.lax.scan(body, x, ts)
     return x
 
 
-def ddpm_step(x: Float[Array, "n H W C"], eps: Float[Array, "n H W C"], a: Float[Array, ""], a_prev: Float[Array, ""],
-              z: Float[Array, "n H W C"]) -> Float[Array, "n H W C"]:
-    """One ancestral step of diffusers' ``DDPMScheduler`` (``fixed_small`` variance, ``clip_sample`` at 1) from a
-    timestep with ``ᾱ = a`` to one with ``ᾱ = a_prev`` (1 after the last), with the step's noise ``z`` given."""
+def ddpm_step(schedule: NoiseSchedule, x: Float[Array, "n H W C"], eps: Float[Array, "n H W C"], a: Float[Array, ""],
+              a_prev: Float[Array, ""], z: Float[Array, "n H W C"]) -> Float[Array, "n H W C"]:
+    """One ancestral step of diffusers' ``DDPMScheduler`` (``fixed_small`` variance; x₀ limited by the schedule's
+    clipping or dynamic thresholding, :func:`limit_x0`) from a timestep with ``ᾱ = a`` to one with ``ᾱ = a_prev``
+    (1 after the last), with the step's noise ``z`` given."""
     beta = 1.0 - a / a_prev
-    x0 = jnp.clip((x - jnp.sqrt(1.0 - a) * eps) / jnp.sqrt(a), -1.0, 1.0)
+    x0 = limit_x0(schedule, (x - jnp.sqrt(1.0 - a) * eps) / jnp.sqrt(a))
     mean = (jnp.sqrt(a_prev) * beta / (1.0 - a)) * x0 + (jnp.sqrt(1.0 - beta) * (1.0 - a_prev) / (1.0 - a)) * x
     var = jnp.maximum((1.0 - a_prev) / (1.0 - a) * beta, 1e-20)
     return mean + jnp.where(a_prev < 1.0, jnp.sqrt(var), 0.0) * z
@@ -231,7 +234,7 @@ def ddpm_sample(unet: UNet, schedule: NoiseSchedule, cond: Float[Array, "L D"], 
         t, k = inp
         a = abar[t]
         a_prev = jnp.where(t - stride >= 0, abar[jnp.maximum(t - stride, 0)], 1.0)
-        return ddpm_step(x, guided(x, t), a, a_prev, jax.random.normal(k, x.shape)), None
+        return ddpm_step(schedule, x, guided(x, t), a, a_prev, jax.random.normal(k, x.shape)), None
 
     x, _ = jax.lax.scan(body, x, (ts, jax.random.split(k_steps, steps)))
     return x
