@@ -165,11 +165,11 @@ class _LinearEps:
 jax.tree_util.register_pytree_node(_LinearEps, lambda m: ((m.w,), None), lambda _, c: _LinearEps(*c))
 
 
-#: the x₀ limits the samplers follow: the bundle's (IF's dynamic thresholding), diffusers' default clipping, none
+#: the x₀ limits the samplers follow: IF stage I's dynamic thresholding, the bundle's clipping (diffusers' default), none
 X0_LIMITS = {
-    "thresholding": {},
-    "clip": {"thresholding": False},
-    "none": {"thresholding": False, "clip_sample": False},
+    "thresholding": {"thresholding": True, "dynamic_thresholding_ratio": 0.95, "sample_max_value": 1.5},
+    "clip": {},
+    "none": {"clip_sample": False},
 }
 
 
@@ -237,7 +237,7 @@ def test_ddpm_sampler_matches_diffusers(monkeypatch, limit):
     np.testing.assert_allclose(ours, x.numpy(), rtol=1e-4, atol=1e-4)
     assert np.abs(ours - np.asarray(td.ddim_sample(model, schedule, cond, uncond, key=key, n=2, steps=steps,
                                                    guidance_scale=2.0, resolution=8))).max() > 1e-2  # not DDIM
-    if limit != "thresholding":  # the limit is active on this model: the bundle's thresholding samples differ
+    if limit != "clip":  # the limit is active on this model: the bundle's clipped samples differ
         bundle = schedule_from_config(td.scheduler_config(td.DiffusionTrainConfig()))
         other = td.ddpm_sample(model, bundle, cond, uncond, key=key, n=2, steps=steps, guidance_scale=2.0, resolution=8)
         assert np.abs(ours - np.asarray(other)).max() > 1e-2

@@ -137,10 +137,12 @@ def scheduler_config(config: DiffusionTrainConfig) -> dict[str, Any]:
         "variance_type": "fixed_small",
         "clip_sample": True,
         "clip_sample_range": 1.0,
-        # DeepFloyd-IF stage I's own sampling limits (dynamic thresholding of the predicted x₀)
-        "thresholding": True,
-        "dynamic_thresholding_ratio": 0.95,
-        "sample_max_value": 1.5,
+        # x₀ clipped at ±1, not IF stage I's dynamic thresholding (thresholding, 0.95, 1.5): measured on the tiny IF
+        # (32 held-out samples per prompt, DDPM 100, CFG 7.5) thresholding gave mean 0.80 / min 0.50 against
+        # clipping's 0.85 / 0.53 (experiments/RESULTS.md, sixth session)
+        "thresholding": False,
+        "dynamic_thresholding_ratio": 0.995,
+        "sample_max_value": 1.0,
         "timestep_spacing": "leading",
         "steps_offset": 0,
         "rescale_betas_zero_snr": False,
