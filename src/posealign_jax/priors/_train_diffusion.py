@@ -137,9 +137,9 @@ def scheduler_config(config: DiffusionTrainConfig) -> dict[str, Any]:
         "variance_type": "fixed_small",
         "clip_sample": True,
         "clip_sample_range": 1.0,
-        # x₀ clipped at ±1, not IF stage I's dynamic thresholding (thresholding, 0.95, 1.5): measured on the tiny IF
-        # (32 held-out samples per prompt, DDPM 100, CFG 7.5) thresholding gave mean 0.80 / min 0.50 against
-        # clipping's 0.85 / 0.53 (experiments/RESULTS.md, sixth session)
+        # x₀ clipped at ±1, not IF stage I's dynamic thresholding (thresholding, 0.95, 1.5): on the tiny IF (32
+        # held-out samples per prompt, DDPM 100, CFG 7.5) thresholding lowered the species mean on both weights
+        # tried (0.85 → 0.81 and 0.85 → 0.80; experiments/RESULTS.md, sixth session)
         "thresholding": False,
         "dynamic_thresholding_ratio": 0.995,
         "sample_max_value": 1.0,
