@@ -5,7 +5,6 @@ from ._schedule import BETA_SCHEDULES, PREDICTION_TYPES, NoiseSchedule, limit_x0
 from ._sds import SDSOutput, SDSReference, sample_timesteps, sds
 
 __all__ = [
-    "limit_x0",
     "BETA_SCHEDULES",
     "PREDICTION_TYPES",
     "NoiseSchedule",
@@ -14,6 +13,7 @@ __all__ = [
     "clip_image_features",
     "clip_loss",
     "clip_text_features",
+    "limit_x0",
     "load_schedule",
     "sample_timesteps",
     "schedule_from_config",

@@ -38,7 +38,7 @@ SCHEDULER_CLASSES = ("DDPMScheduler", "DDIMScheduler")
                       "dynamic_thresholding_ratio", "sample_max_value"])
 @dataclasses.dataclass(frozen=True)
 class NoiseSchedule:
-    """A discrete diffusion schedule (a pytree; ``prediction_type`` and ``variance_type`` are static).
+    """A discrete diffusion schedule (a pytree; every field but ``alphas_cumprod`` is static).
 
     Attributes:
       alphas_cumprod: (T,) float32 ``ᾱ_t`` for ``t = 0 … T−1``.
