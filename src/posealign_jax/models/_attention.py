@@ -186,26 +186,33 @@ def _two_set_attention(
     q = q * jnp.asarray(scale, q.dtype)
     log_bias = jnp.asarray(log_bias, jnp.float32)
 
-    def combine(s1, s2, w1, w2):
+    def combine(s1, s2, w1, w2, *, normalise_first):
+        # normalise_first: as ``_attend`` (probabilities, then the products); else as the chunked path (products,
+        # then one division). Either way a −inf bias gives exactly the same operations as attention over set 1
+        # alone (e2 = 0 adds exact zeros), so "sharing off" matches the call without a reference to rounding.
         s1, s2 = s1.astype(jnp.float32), s2.astype(jnp.float32)
         top = jnp.maximum(s1.max(axis=-1, keepdims=True), s2.max(axis=-1, keepdims=True) + log_bias)
         top = jax.lax.stop_gradient(top)
         e1, e2 = jnp.exp(s1 - top), jnp.exp(s2 - (top - log_bias))
+        den = e1.sum(axis=-1, keepdims=True) + e2.sum(axis=-1, keepdims=True)
+        if normalise_first:
+            e1, e2 = e1 / den, e2 / den
         num = jnp.einsum("...nm,...md->...nd", e1.astype(w1.dtype), w1) + jnp.einsum(
             "...nm,...md->...nd", e2.astype(w2.dtype), w2
         )
-        return num / (e1.sum(axis=-1, keepdims=True) + e2.sum(axis=-1, keepdims=True)).astype(w1.dtype)
+        return num if normalise_first else num / den.astype(w1.dtype)
 
     chunk = _query_chunk(n, m1 + m2) if chunk is None else chunk
     if chunk is None or chunk >= n:
         return combine(
-            jnp.einsum("...nd,...md->...nm", q, k1), jnp.einsum("...nd,...md->...nm", q, k2), v1, v2
+            jnp.einsum("...nd,...md->...nm", q, k1), jnp.einsum("...nd,...md->...nm", q, k2), v1, v2,
+            normalise_first=True,
         )
     assert n % chunk == 0, f"query chunk {chunk} must divide the {n} queries"
 
     def one_head(args):
         qh, k1h, v1h, k2h, v2h = args
-        return jax.lax.map(lambda qc: combine(qc @ k1h.T, qc @ k2h.T, v1h, v2h), qh)
+        return jax.lax.map(lambda qc: combine(qc @ k1h.T, qc @ k2h.T, v1h, v2h, normalise_first=False), qh)
 
     flat = lambda y: y.reshape(b * h, y.shape[2], d)  # noqa: E731
     out = jax.lax.map(one_head, (q.reshape(b * h, n // chunk, chunk, d), flat(k1), flat(v1), flat(k2), flat(v2)))
@@ -242,11 +249,17 @@ def shared_added_kv_attention(
 ) -> Float[Array, "B h N d"]:
     """The target's attention with the reference: keys ``[K_txt, AdaIN(K), K_ref]``, values ``[V_txt, V, V_ref]``."""
     log_bias = jnp.asarray(sharing.log_bias, jnp.float32)
-    active = jnp.isfinite(log_bias)  # a −inf bias means "no reference": AdaIN is skipped too
-    if sharing.adain_queries:
-        q = jnp.where(active, adain(q, q_ref), q)
-    k_hat = jnp.where(active, adain(k, k_ref), k) if sharing.adain_keys else k
-    return _two_set_attention(
-        q, jnp.concatenate([k_txt, k_hat], axis=2), jnp.concatenate([v_txt, v], axis=2), k_ref, v_ref,
-        scale=scale, log_bias=log_bias,
+
+    def shared():
+        q_hat = adain(q, q_ref) if sharing.adain_queries else q
+        k_hat = adain(k, k_ref) if sharing.adain_keys else k
+        return _two_set_attention(
+            q_hat, jnp.concatenate([k_txt, k_hat], axis=2), jnp.concatenate([v_txt, v], axis=2), k_ref, v_ref,
+            scale=scale, log_bias=log_bias,
+        )
+
+    # a −inf bias means "no reference": then this is exactly the attention without one (no AdaIN, no reference
+    # columns; the same operations as ``added_kv_attention``, so the result equals it to the bit)
+    return jax.lax.cond(
+        jnp.isfinite(log_bias), shared, lambda: added_kv_attention(q, k_txt, v_txt, k, v, scale=scale)
     )
