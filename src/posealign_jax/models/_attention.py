@@ -179,7 +179,7 @@ def _two_set_attention(
     the log-bias enters as a shift of the second set's exponent (``e2 = exp(s2 − (max − b))``), so a ``−inf`` bias
     gives ``e2 = 0`` exactly. Equal to ``_softmax_attention`` on the concatenated keys with the bias on the second
     set's columns, without building the (M1 + M2)-wide key and value arrays or adding the bias to every score:
-    ~8 % faster for the target's shared key set on XLA:CPU. Chunked as ``_softmax_attention`` for long attention.
+    4–9 % faster for the target's shared key set on XLA:CPU. Chunked as ``_softmax_attention`` for long attention.
     """
     b, h, n, d = q.shape
     m1, m2 = k1.shape[2], k2.shape[2]
@@ -188,8 +188,7 @@ def _two_set_attention(
 
     def combine(s1, s2, w1, w2, *, normalise_first):
         # normalise_first: as ``_attend`` (probabilities, then the products); else as the chunked path (products,
-        # then one division). Either way a −inf bias gives exactly the same operations as attention over set 1
-        # alone (e2 = 0 adds exact zeros), so "sharing off" matches the call without a reference to rounding.
+        # then one division). A −inf bias gives e2 = 0 (the first set alone, up to rounding).
         s1, s2 = s1.astype(jnp.float32), s2.astype(jnp.float32)
         top = jnp.maximum(s1.max(axis=-1, keepdims=True), s2.max(axis=-1, keepdims=True) + log_bias)
         top = jax.lax.stop_gradient(top)
