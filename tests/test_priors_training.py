@@ -111,6 +111,24 @@ def test_diffusion_step_lowers_loss(batch_data, tokenizers):
                                              empty_mask=jnp.asarray(e_mask[0]))
     before, after = _one_step_lowers(loss, params, batch)
     assert after < before - 1e-4, (before, after)
+    # the high-noise weighting: the same timesteps and noise (same key), so the same unweighted ε-MSE; the weights
+    # are ≥ 1, and 1 at a cap of 1 (the plain loss)
+    key = jax.random.PRNGKey(5)
+    plain, aux = jax.jit(loss)(params, batch, key)
+    weighted, aux_w = jax.jit(lambda p, b, k: td.diffusion_loss(
+        u_cfg, t_cfg, p, b, k, alphas_cumprod=schedule.alphas_cumprod, caption_dropout=0.1,
+        empty_ids=jnp.asarray(e_ids[0]), empty_mask=jnp.asarray(e_mask[0]), high_noise_weight_cap=1000.0))(params, batch, key)
+    assert float(plain) == float(aux["eps_mse"])
+    np.testing.assert_allclose(float(aux_w["eps_mse"]), float(plain), rtol=1e-6)
+    assert float(weighted) >= float(plain)
+
+
+def test_high_noise_weight_is_the_x0_weight_below_snr_one_capped():
+    a = jnp.asarray([0.99, 0.5, 0.2, 0.01, 1e-5])  # SNR 99, 1, 0.25, 0.0101, 1e-5
+    np.testing.assert_allclose(np.asarray(td.high_noise_weight(a, 1000.0)), [1.0, 1.0, 4.0, 99.0, 1000.0], rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(td.high_noise_weight(a, 1.0)), np.ones(5))
+    with pytest.raises(ValueError, match="high_noise_weight_cap must be >= 1"):
+        td.high_noise_weight(a, 0.5)
 
 
 def test_resume_equals_uninterrupted_run(batch_data, tmp_path):

@@ -64,6 +64,11 @@ class DiffusionTrainConfig:
       balance_species: batches drawn with every species equally likely (with replacement, seeded per step)
         instead of epochs over the images. The world's bias leaves giraffes and horses a third of the images of
         the other species (one pose of three); this evens the species without changing which poses are seen.
+      high_noise_weight_cap: each sample's ε-MSE is weighted by ``clip((1 − ᾱ_t)/ᾱ_t, 1, cap)``: 1 where the
+        signal-to-noise ratio is ≥ 1, and where it is below, the weight that makes the ε-MSE equal the MSE of the
+        x₀ it implies (x₀ = (x_t − √(1−ᾱ)ε)/√ᾱ), capped. The plain ε-MSE barely penalises a bad x₀ at the
+        highest timesteps (an x₀ error e costs ᾱ/(1−ᾱ)·e², 2.4e-4·e² at t = 990), where ancestral sampling decides
+        the layout. 1 (the default) is the plain ε-MSE.
     """
 
     data: str = "experiments/_work/data/prior_white"
@@ -89,6 +94,7 @@ class DiffusionTrainConfig:
     log_every: int = 10
     init_from: str = ""
     balance_species: bool = False
+    high_noise_weight_cap: float = 1.0
 
 
 def unet_config(config: DiffusionTrainConfig, *, resolution: int) -> UNetConfig:
@@ -149,10 +155,19 @@ def scheduler_config(config: DiffusionTrainConfig) -> dict[str, Any]:
     }
 
 
+def high_noise_weight(alpha_bar: Float[Array, "*b"], cap: float) -> Float[Array, "*b"]:
+    """The per-sample loss weight ``clip((1 − ᾱ)/ᾱ, 1, cap)``: 1 at SNR ≥ 1, the x₀-MSE weight 1/SNR below, capped."""
+    if cap < 1.0:
+        raise ValueError(f"high_noise_weight_cap must be >= 1 (1: the plain ε-MSE), got {cap}")
+    return jnp.clip((1.0 - alpha_bar) / alpha_bar, 1.0, cap)
+
+
 def diffusion_loss(unet_cfg: UNetConfig, t5_cfg: T5Config, params: Any, batch: dict, key: Array, *,
-                   alphas_cumprod: Float[Array, " T"], caption_dropout: float, empty_ids: Array, empty_mask: Array
-                   ) -> tuple[Array, dict]:
-    """ε-prediction MSE at uniform timesteps, the caption replaced by "" with probability ``caption_dropout``."""
+                   alphas_cumprod: Float[Array, " T"], caption_dropout: float, empty_ids: Array, empty_mask: Array,
+                   high_noise_weight_cap: float = 1.0) -> tuple[Array, dict]:
+    """ε-prediction MSE at uniform timesteps, the caption replaced by "" with probability ``caption_dropout``;
+    each sample weighted by ``clip((1 − ᾱ)/ᾱ, 1, high_noise_weight_cap)`` (1: the plain ε-MSE). Aux: the
+    unweighted ``eps_mse``."""
     x0 = batch["images"].astype(jnp.float32) / 127.5 - 1.0
     B = x0.shape[0]
     k_flip, k_t, k_eps, k_drop = jax.random.split(key, 4)
@@ -167,8 +182,11 @@ def diffusion_loss(unet_cfg: UNetConfig, t5_cfg: T5Config, params: Any, batch: d
     mask = jnp.where(drop[:, None], empty_mask[None], batch["mask"])
     states = T5EncoderModule(t5_cfg).apply({"params": params["text_encoder"]}, ids, mask)
     out = UNet(unet_cfg, params["unet"])(x_t, t.astype(jnp.float32), states)
-    loss = jnp.mean((out[..., :3] - eps) ** 2)
-    return loss, {}
+    per_sample = jnp.mean((out[..., :3] - eps) ** 2, axis=(1, 2, 3))
+    if high_noise_weight_cap == 1.0:
+        return jnp.mean(per_sample), {"eps_mse": jnp.mean(per_sample)}
+    w = high_noise_weight(a[:, 0, 0, 0], high_noise_weight_cap)
+    return jnp.mean(w * per_sample), {"eps_mse": jnp.mean(per_sample)}
 
 
 def _sampling_setup(unet: UNet, schedule: NoiseSchedule, cond, uncond, *, n: int, steps: int, guidance_scale):
@@ -277,7 +295,8 @@ def run(config: DiffusionTrainConfig, out_dir: str | os.PathLike, *, resume: boo
     optimizer = adamw(learning_rate=config.learning_rate, steps=config.steps, warmup=config.warmup,
                       weight_decay=config.weight_decay)
     loss = partial(diffusion_loss, u_cfg, t_cfg, alphas_cumprod=schedule.alphas_cumprod,
-                   caption_dropout=config.caption_dropout, empty_ids=jnp.asarray(e_ids[0]), empty_mask=jnp.asarray(e_mask[0]))
+                   caption_dropout=config.caption_dropout, empty_ids=jnp.asarray(e_ids[0]), empty_mask=jnp.asarray(e_mask[0]),
+                   high_noise_weight_cap=config.high_noise_weight_cap)
     step = make_train_step(loss, optimizer)
     n = len(images)
     train_species = np.asarray(train["species"]).astype(np.int32) if config.balance_species else None
