@@ -183,9 +183,7 @@ def diffusion_loss(unet_cfg: UNetConfig, t5_cfg: T5Config, params: Any, batch: d
     states = T5EncoderModule(t5_cfg).apply({"params": params["text_encoder"]}, ids, mask)
     out = UNet(unet_cfg, params["unet"])(x_t, t.astype(jnp.float32), states)
     per_sample = jnp.mean((out[..., :3] - eps) ** 2, axis=(1, 2, 3))
-    if high_noise_weight_cap == 1.0:
-        return jnp.mean(per_sample), {"eps_mse": jnp.mean(per_sample)}
-    w = high_noise_weight(a[:, 0, 0, 0], high_noise_weight_cap)
+    w = high_noise_weight(a[:, 0, 0, 0], high_noise_weight_cap)  # exactly 1 at a cap of 1
     return jnp.mean(w * per_sample), {"eps_mse": jnp.mean(per_sample)}
 
 
