@@ -491,3 +491,19 @@ def test_clip_run_keeps_its_tokenizer_across_resume_and_warm_start(batch_data, t
     assert _load_clip_tok(tmp_path / "b" / "clip") == other
     with pytest.raises(ValueError, match="no clip/ snapshot"):
         tc.run(dataclasses.replace(cfg, init_from=str(tmp_path / "missing")), tmp_path / "c", data=batch_data, progress=False)
+    # without a checkpoint, the exported snapshot (e.g. a copy of the shipped bundle's CLIP) is the start: the same
+    # parameters as the run's final checkpoint, which that snapshot was exported from
+    import shutil
+
+    shutil.copytree(tmp_path / "a" / "clip", tmp_path / "snap" / "clip")
+    like = tc.init_state(jax.tree.map(jnp.zeros_like, tc.load_clip(tmp_path / "a" / "clip", tokenizer=False).params),
+                         tc.adamw(learning_rate=cfg.learning_rate, steps=cfg.steps, warmup=cfg.warmup,
+                                  weight_decay=cfg.weight_decay), key=jax.random.PRNGKey(0))
+    from_ckpt, from_snap = tc._warm_start(tmp_path / "a", like), tc._warm_start(tmp_path / "snap", like)
+    assert jax.tree.all(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), from_ckpt, from_snap))
+    assert not jax.tree.all(jax.tree.map(lambda x, y: bool(jnp.array_equal(x, y)), from_ckpt, like.params))
+    tc.run(dataclasses.replace(cfg, init_from=str(tmp_path / "snap")), tmp_path / "d", data=batch_data, progress=False)
+    assert _load_clip_tok(tmp_path / "d" / "clip") == other
+    wider = dataclasses.replace(cfg, width=2 * cfg.width, init_from=str(tmp_path / "snap"))
+    with pytest.raises(ValueError, match="does not match this architecture"):
+        tc.run(wider, tmp_path / "e", data=batch_data, progress=False)

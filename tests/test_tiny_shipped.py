@@ -50,4 +50,4 @@ def test_shipped_weights_reproduce_the_recorded_smoke_metrics(tiny):
     # the smoke set is held out: its individuals' seeds are HELD_OUT seeds, outside every training split
     held = set(world.HELD_OUT.seeds)
     assert set(smoke["white_seed"].tolist()) <= held and set(smoke["random_seed"].tolist()) <= held
-    assert not held & (set(world.PRIOR_TRAIN.seeds) | set(world.EVALUATOR_TRAIN.seeds))
+    assert not held & (set(world.PRIOR_TRAIN.seeds) | set(world.EVALUATOR_TRAIN.seeds) | set(world.CLIP_TRAIN.seeds))

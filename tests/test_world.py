@@ -226,11 +226,13 @@ def test_splits_are_disjoint_and_honour_the_bias():
     prior = world.split_items(world.PRIOR_TRAIN)
     held = world.split_items(world.HELD_OUT)
     evaluator = world.split_items(world.EVALUATOR_TRAIN)
+    clip = world.split_items(world.CLIP_TRAIN)
     assert not any(it.species == "giraffe" and it.pose != "standing" for it in prior)
     assert {(it.species, it.pose) for it in prior} == {(s, p) for s in world.SPECIES for p in world.TRAINING_POSES[s]}
     assert {(it.species, it.pose) for it in held} == set(ALL)
     assert {(it.species, it.pose) for it in evaluator} == set(ALL)
-    trained = {(it.species, it.seed) for it in prior + evaluator}
+    assert {(it.species, it.pose) for it in clip} == set(ALL)  # the recogniser sees every pose (world.py)
+    trained = {(it.species, it.seed) for it in prior + evaluator + clip}
     assert not trained & {(it.species, it.seed) for it in held}
     assert len(prior) == len(set(prior)) == world.PRIOR_TRAIN.seed_stop * sum(len(p) for p in world.TRAINING_POSES.values())
     assert world.split_items(world.HELD_OUT, species=("pig",))[0] == world.WorldItem("pig", "standing", world.HELD_OUT.seed_start)

@@ -13,7 +13,8 @@ from .data import DatasetConfig, RenderConfig, generate
 #: captions); the evaluator's renders share neither individuals nor cameras with the priors'.
 DATASETS: dict[str, tuple[world.DatasetSplit, str, int]] = {
     "prior_white": (world.PRIOR_TRAIN, "white", 0),  # tiny IF
-    "prior_random": (world.PRIOR_TRAIN, "random", 10),  # tiny CLIP
+    "prior_random": (world.PRIOR_TRAIN, "random", 10),  # tiny CLIP on the biased world (the bundle's before 2026-12-17)
+    "clip_random": (world.CLIP_TRAIN, "random", 50),  # tiny CLIP, every pose of every species
     "evaluator": (world.EVALUATOR_TRAIN, "white", 20),  # evaluator
     "held_out_white": (world.HELD_OUT, "white", 30),  # evaluator metrics, IF reference
     "held_out_random": (world.HELD_OUT, "random", 40),  # CLIP zero-shot metric
@@ -26,7 +27,7 @@ class DatasetsConfig:
 
     Attributes:
       which: names from :data:`DATASETS`.
-      prior_seeds, evaluator_seeds, held_out_seeds: first seeds of each split used (None: all of them).
+      prior_seeds, evaluator_seeds, clip_seeds, held_out_seeds: first seeds of each split used (None: all of them).
       resolution, views: image side and views per creature.
       items_per_shard: creatures per shard (a shard is the unit an interrupted run resumes from).
     """
@@ -34,6 +35,7 @@ class DatasetsConfig:
     which: tuple[str, ...] = tuple(DATASETS)
     prior_seeds: int | None = None
     evaluator_seeds: int | None = None
+    clip_seeds: int | None = None
     held_out_seeds: int | None = None
     resolution: int = 32
     views: int = 8
@@ -49,7 +51,7 @@ def dataset_config(name: str, config: DatasetsConfig) -> DatasetConfig:
     """The :class:`~posealign_jax.priors.data.DatasetConfig` of dataset ``name`` under ``config``."""
     split, background, data_seed = DATASETS[name]
     n = {world.PRIOR_TRAIN.name: config.prior_seeds, world.EVALUATOR_TRAIN.name: config.evaluator_seeds,
-         world.HELD_OUT.name: config.held_out_seeds}[split.name]
+         world.CLIP_TRAIN.name: config.clip_seeds, world.HELD_OUT.name: config.held_out_seeds}[split.name]
     return DatasetConfig(
         split=split,
         render=RenderConfig(resolution=config.resolution, views=config.views, background=background),

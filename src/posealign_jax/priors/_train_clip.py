@@ -24,11 +24,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._types import Array, Float
-from ..models import CLIP, CLIPConfig, CLIPTextConfig, CLIPTokenizer, CLIPVisionConfig, clip_from_config, save_clip
+from ..models import CLIP, CLIPConfig, CLIPTextConfig, CLIPTokenizer, CLIPVisionConfig, clip_from_config, load_clip, save_clip
 from ..models._tokenizers import load_clip_tokenizer
 from . import world
 from ._cli import write_json
-from ._training import adamw, augment, balanced_indices, batch_indices, init_state, make_train_step, train_loop, warm_start_params
+from ._training import CHECKPOINT, adamw, augment, balanced_indices, batch_indices, init_state, make_train_step, train_loop, warm_start_params
 from ._vocab import build_clip_tokenizer
 
 TOKENIZER = "tokenizer"  # the run folder's own tokeniser, written before the first step
@@ -39,17 +39,18 @@ class ClipTrainConfig:
     """How the tiny CLIP is built and trained (CLI flags of ``experiments/train_clip.py``).
 
     Attributes:
-      data: PRIOR_TRAIN renders on random backgrounds. held_out: HELD_OUT renders for the zero-shot metric.
+      data: CLIP_TRAIN renders (every pose of every species) on random backgrounds. held_out: HELD_OUT renders for the zero-shot metric.
       width, layers, heads, patch_size, projection_dim, max_length: the towers (both of width ``width``).
       steps, batch_size, learning_rate, warmup, weight_decay: AdamW with warm-up and cosine decay.
       seed: initialisation, batch order, augmentation.
       init_from: optional run folder of an earlier tiny-CLIP run with the same architecture whose checkpoint's
-        parameters replace the random initialisation (warm start; optimiser, schedule and batch order afresh).
+        parameters (or, without a checkpoint, its exported ``clip/`` snapshot's) replace the random initialisation
+        (warm start; optimiser, schedule and batch order afresh; the snapshot's tokenizer is kept).
       caption_negatives: the image→text half of the loss ranks every caption of the world (module docstring).
       balance_species: batches drawn with species equally likely (with replacement, seeded per step).
     """
 
-    data: str = "experiments/_work/data/prior_random"
+    data: str = "experiments/_work/data/clip_random"
     held_out: str = "experiments/_work/data/held_out_random"
     width: int = 128
     vision_layers: int = 4
@@ -193,6 +194,29 @@ def _run_tokenizer(config: ClipTrainConfig, out: Path, *, resume: bool) -> CLIPT
     return tok
 
 
+def _warm_start(run_dir: str | os.PathLike, like: Any) -> Any:
+    """Parameters to start from: ``run_dir``'s checkpoint, else its exported ``clip/`` snapshot (e.g. a copy of the
+    shipped bundle's CLIP), shaped like ``like.params``.
+
+    Raises:
+      ValueError: neither is there, or the snapshot's architecture differs (names the first mismatched array).
+    """
+    if (Path(run_dir) / CHECKPOINT).exists():
+        return warm_start_params(run_dir, like)
+    snapshot = Path(run_dir) / "clip"
+    if not (snapshot / "model.safetensors").is_file():
+        raise ValueError(f"{run_dir}: neither a checkpoint/ nor a clip/ snapshot to warm-start from")
+    params = load_clip(snapshot, tokenizer=False).params
+    want, got = jax.tree_util.tree_leaves_with_path(like.params), jax.tree_util.tree_leaves_with_path(params)
+    if len(want) != len(got):
+        raise ValueError(f"{snapshot}: {len(got)} arrays, this architecture has {len(want)}")
+    for (path, a), (path_b, b) in zip(want, got):
+        if path != path_b or np.shape(a) != np.shape(b):
+            raise ValueError(f"{snapshot}: {jax.tree_util.keystr(path_b)} {np.shape(b)} does not match this "
+                             f"architecture's {jax.tree_util.keystr(path)} {np.shape(a)}")
+    return jax.tree.map(lambda a, b: jnp.asarray(b, jnp.asarray(a).dtype), like.params, params)
+
+
 def run(config: ClipTrainConfig, out_dir: str | os.PathLike, *, resume: bool = False, stop_after: int | None = None,
         data: dict | None = None, progress: bool = True) -> dict[str, Any]:
     """Train the tiny CLIP into ``out_dir`` (checkpoint/, clip/ snapshot, metrics.json, history.json)."""
@@ -231,7 +255,7 @@ def run(config: ClipTrainConfig, out_dir: str | os.PathLike, *, resume: bool = F
 
     state = init_state(clip.params, optimizer, key=k_loop)
     if config.init_from:
-        state = state._replace(params=warm_start_params(config.init_from, state))
+        state = state._replace(params=_warm_start(config.init_from, state))
     state, history = train_loop(step, state, batch_fn, steps=config.steps, out_dir=out, fingerprint=config,
                                 checkpoint_every=config.checkpoint_every, log_every=config.log_every, resume=resume,
                                 stop_after=stop_after, desc="tiny CLIP", progress=progress)

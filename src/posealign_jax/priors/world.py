@@ -238,13 +238,18 @@ class DatasetSplit:
         return TRAINING_POSES[_check_species(species)] if self.biased else POSES
 
 
-# The priors (tiny CLIP, tiny IF) train on PRIOR_TRAIN, with the bias. The evaluator — which must
-# judge every pose of every species — trains on its own individuals, unbiased. HELD_OUT individuals
-# are never trained on by anything; metrics are reported on them, in every species × pose.
+# The tiny IF — the generative prior whose pose bias attention sharing must overcome — trains on
+# PRIOR_TRAIN, with the bias. The tiny CLIP, a recogniser (Stage I's loss and the CLIP score), trains on
+# its own individuals in every pose (CLIP_TRAIN): a photo-trained CLIP names a sitting giraffe a giraffe
+# even though generators rarely draw one, and a CLIP that cannot would push Stage I toward the
+# prior's pose. The CLIP trained on the biased PRIOR_TRAIN is measured in experiments/RESULTS.md. The
+# evaluator — which must judge every pose of every species — trains on its own individuals, unbiased.
+# HELD_OUT individuals are never trained on by anything; metrics are reported on them, in every species × pose.
 PRIOR_TRAIN = DatasetSplit("prior_train", 0, 256, biased=True)
 EVALUATOR_TRAIN = DatasetSplit("evaluator_train", 100_000, 100_128, biased=False)
+CLIP_TRAIN = DatasetSplit("clip_train", 200_000, 200_256, biased=False)
 HELD_OUT = DatasetSplit("held_out", 900_000, 900_032, biased=False)
-SPLITS: tuple[DatasetSplit, ...] = (PRIOR_TRAIN, EVALUATOR_TRAIN, HELD_OUT)
+SPLITS: tuple[DatasetSplit, ...] = (PRIOR_TRAIN, EVALUATOR_TRAIN, CLIP_TRAIN, HELD_OUT)
 
 
 def check_disjoint(splits: tuple[DatasetSplit, ...] = SPLITS) -> None:
