@@ -211,7 +211,7 @@ def test_ddim_sampler_matches_diffusers(limit):
     np.testing.assert_allclose(ours, x.numpy(), rtol=1e-4, atol=1e-4)
 
 
-def test_zero_shot_splits_trained_and_never_trained_pairs(batch_data, tokenizers):
+def test_zero_shot_splits_the_biased_worlds_pairs_from_the_others(batch_data, tokenizers):
     from posealign_jax.models import CLIP
 
     tok, _ = tokenizers
@@ -222,11 +222,11 @@ def test_zero_shot_splits_trained_and_never_trained_pairs(batch_data, tokenizers
     m = tc.zero_shot(clip, batch_data["images"], sp, pose=pose)
     never = [world.POSES[q] not in world.TRAINING_POSES[world.SPECIES[s]] for s, q in zip(sp, pose)]
     assert any(never) and not all(never)
-    assert m["n_images_untrained_pairs"] == sum(never) and m["n_images_trained_pairs"] == len(sp) - sum(never)
-    total = (m["zero_shot_top1_trained_pairs"] * m["n_images_trained_pairs"]
-             + m["zero_shot_top1_untrained_pairs"] * m["n_images_untrained_pairs"]) / len(sp)
+    assert m["n_images_other_pairs"] == sum(never) and m["n_images_prior_train_pairs"] == len(sp) - sum(never)
+    total = (m["zero_shot_top1_prior_train_pairs"] * m["n_images_prior_train_pairs"]
+             + m["zero_shot_top1_other_pairs"] * m["n_images_other_pairs"]) / len(sp)
     assert np.isclose(total, m["zero_shot_top1"])
-    assert "zero_shot_top1_trained_pairs" not in tc.zero_shot(clip, batch_data["images"], sp)
+    assert "zero_shot_top1_prior_train_pairs" not in tc.zero_shot(clip, batch_data["images"], sp)
 
 
 @pytest.mark.parametrize("limit", list(X0_LIMITS))

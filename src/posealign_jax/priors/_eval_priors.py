@@ -189,11 +189,11 @@ def results_section(m: dict[str, Any], *, command: str) -> str:
         met = "—" if a["met"] is None else ("yes" if a["met"] else "**no**")
         lines.append(f"| {k} | {fmt(a['value'])} | {a['threshold']:.2f} | {met} |")
     rb = m.get("clip", {}).get("random_background") or {}
-    if rb.get("zero_shot_top1_trained_pairs") is not None:
-        lines.append(f"\ntiny CLIP zero-shot on the (species, pose) pairs it was trained on: "
-                     f"{rb['zero_shot_top1_trained_pairs']:.3f} ({rb['n_images_trained_pairs']} renders); on the pairs the "
-                     f"biased world never shows it ({', '.join(world.BIASED_SPECIES)} not standing): "
-                     f"{fmt(rb['zero_shot_top1_untrained_pairs'])} ({rb['n_images_untrained_pairs']}); by species: "
+    if rb.get("zero_shot_top1_prior_train_pairs") is not None:
+        lines.append(f"\ntiny CLIP zero-shot on the (species, pose) pairs of the biased world (world.PRIOR_TRAIN, the "
+                     f"tiny IF's): {rb['zero_shot_top1_prior_train_pairs']:.3f} ({rb['n_images_prior_train_pairs']} "
+                     f"renders); on the others ({', '.join(world.BIASED_SPECIES)} not standing): "
+                     f"{fmt(rb['zero_shot_top1_other_pairs'])} ({rb['n_images_other_pairs']}); by species: "
                      + ", ".join(f"{k} {v:.2f}" for k, v in rb["by_species"].items()) + ".")
     if "tiny_if" in m:
         t = m["tiny_if"]

@@ -148,8 +148,9 @@ def zero_shot(clip: CLIP, images: np.ndarray, species: np.ndarray, *, pose: np.n
               batch: int = 256) -> dict[str, Any]:
     """Zero-shot species top-1 of single renders ``images`` (uint8 NHWC) against the template-ensembled species texts.
 
-    With ``pose`` (pose indices) also the top-1 on the (species, pose) pairs the priors were trained on and on
-    those they never saw (the biased species outside their training poses, e.g. a sitting giraffe).
+    With ``pose`` (pose indices) also the top-1 on the (species, pose) pairs of the biased world
+    (``prior_train_pairs``: :data:`world.TRAINING_POSES`, what the tiny IF trains on) and on the others
+    (``other_pairs``: the biased species outside their training poses, e.g. a sitting giraffe).
     """
     text = species_text_features(clip)
     single = jnp.stack([_unit(clip.encode_text(clip.tokenize([f"a 3d rendering of {world.captions_for(s)[0]}"])))[0]
@@ -169,7 +170,7 @@ def zero_shot(clip: CLIP, images: np.ndarray, species: np.ndarray, *, pose: np.n
     }
     if pose is not None:
         trained = np.array([world.POSES[int(q)] in world.TRAINING_POSES[world.SPECIES[s]] for s, q in zip(species, pose)], bool)
-        for name, sel in (("trained_pairs", trained), ("untrained_pairs", ~trained)):
+        for name, sel in (("prior_train_pairs", trained), ("other_pairs", ~trained)):
             out[f"zero_shot_top1_{name}"] = float(np.mean(pred[sel] == species[sel])) if sel.any() else None
             out[f"n_images_{name}"] = int(sel.sum())
     return out
