@@ -505,5 +505,5 @@ def test_clip_run_keeps_its_tokenizer_across_resume_and_warm_start(batch_data, t
     tc.run(dataclasses.replace(cfg, init_from=str(tmp_path / "snap")), tmp_path / "d", data=batch_data, progress=False)
     assert _load_clip_tok(tmp_path / "d" / "clip") == other
     wider = dataclasses.replace(cfg, width=2 * cfg.width, init_from=str(tmp_path / "snap"))
-    with pytest.raises(ValueError, match="does not match this architecture"):
+    with pytest.raises(ValueError, match="another architecture"):
         tc.run(wider, tmp_path / "e", data=batch_data, progress=False)

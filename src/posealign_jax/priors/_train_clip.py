@@ -28,7 +28,8 @@ from ..models import CLIP, CLIPConfig, CLIPTextConfig, CLIPTokenizer, CLIPVision
 from ..models._tokenizers import load_clip_tokenizer
 from . import world
 from ._cli import write_json
-from ._training import CHECKPOINT, adamw, augment, balanced_indices, batch_indices, init_state, make_train_step, train_loop, warm_start_params
+from ._training import (CHECKPOINT, adamw, augment, balanced_indices, batch_indices, init_state, make_train_step, params_like,
+                        train_loop, warm_start_params)
 from ._vocab import build_clip_tokenizer
 
 TOKENIZER = "tokenizer"  # the run folder's own tokeniser, written before the first step
@@ -200,22 +201,14 @@ def _warm_start(run_dir: str | os.PathLike, like: Any) -> Any:
     shipped bundle's CLIP), shaped like ``like.params``.
 
     Raises:
-      ValueError: neither is there, or the snapshot's architecture differs (names the first mismatched array).
+      ValueError: neither is there, or the snapshot's architecture differs (:func:`._training.params_like`).
     """
     if (Path(run_dir) / CHECKPOINT).exists():
         return warm_start_params(run_dir, like)
     snapshot = Path(run_dir) / "clip"
     if not (snapshot / "model.safetensors").is_file():
         raise ValueError(f"{run_dir}: neither a checkpoint/ nor a clip/ snapshot to warm-start from")
-    params = load_clip(snapshot, tokenizer=False).params
-    want, got = jax.tree_util.tree_leaves_with_path(like.params), jax.tree_util.tree_leaves_with_path(params)
-    if len(want) != len(got):
-        raise ValueError(f"{snapshot}: {len(got)} arrays, this architecture has {len(want)}")
-    for (path, a), (path_b, b) in zip(want, got):
-        if path != path_b or np.shape(a) != np.shape(b):
-            raise ValueError(f"{snapshot}: {jax.tree_util.keystr(path_b)} {np.shape(b)} does not match this "
-                             f"architecture's {jax.tree_util.keystr(path)} {np.shape(a)}")
-    return jax.tree.map(lambda a, b: jnp.asarray(b, jnp.asarray(a).dtype), like.params, params)
+    return params_like(load_clip(snapshot, tokenizer=False).params, like.params, source=str(snapshot))
 
 
 def run(config: ClipTrainConfig, out_dir: str | os.PathLike, *, resume: bool = False, stop_after: int | None = None,

@@ -37,6 +37,7 @@ from ._training import (
     batch_indices,
     init_state,
     make_train_step,
+    params_like,
     train_loop,
     warm_start_params,
 )
@@ -349,14 +350,7 @@ def warm_start(path: str | os.PathLike, like: TrainState, tokenizer) -> dict[str
     if t5.tokenizer is None or t5.tokenizer.model_proto != tokenizer.model_proto:
         raise ValueError(f"init_from {root}: tokenizer/spiece.model is missing or is not the caption vocabulary "
                          "this run builds; its text encoder cannot be warm-started")
-    params = {"unet": unet.params, "text_encoder": t5.params}
-    got = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(params)}
-    want = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(like.params)}
-    if got != want:
-        bad = sorted(set(got) ^ set(want)) or sorted(k for k in got if got[k] != want[k])
-        raise ValueError(f"init_from {root}: another architecture than this run's config (first mismatch: {bad[0]}"
-                         f" {got.get(bad[0])} vs {want.get(bad[0])})")
-    return jax.tree_util.tree_map(lambda a, b: jnp.asarray(a, jnp.asarray(b).dtype), params, like.params)
+    return params_like({"unet": unet.params, "text_encoder": t5.params}, like.params, source=str(root))
 
 
 def _tail_mean(history: list[dict], steps: int) -> float | None:

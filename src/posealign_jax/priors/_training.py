@@ -114,6 +114,21 @@ def warm_start_params(run_dir: str | os.PathLike, like: TrainState) -> Any:
     return state.params
 
 
+def params_like(params: Any, like: Any, *, source: str) -> Any:
+    """``params`` (e.g. loaded from a snapshot) cast to the dtypes of ``like``, which must have the same names and shapes.
+
+    Raises:
+      ValueError: another tree or other shapes (names ``source`` and the first mismatched array).
+    """
+    got = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(params)}
+    want = {jax.tree_util.keystr(k): np.shape(v) for k, v in jax.tree_util.tree_leaves_with_path(like)}
+    if got != want:
+        bad = sorted(set(got) ^ set(want)) or sorted(k for k in got if got[k] != want[k])
+        raise ValueError(f"init_from {source}: another architecture than this run's config (first mismatch: {bad[0]}"
+                         f" {got.get(bad[0])} vs {want.get(bad[0])})")
+    return jax.tree_util.tree_map(lambda a, b: jnp.asarray(a, jnp.asarray(b).dtype), params, like)
+
+
 def train_loop(
     step_fn: Callable[[TrainState, dict], tuple[TrainState, dict]],
     state: TrainState,
