@@ -94,6 +94,27 @@ def test_clip_step_lowers_loss(batch_data, tokenizers, caption_negatives):
     assert after < before - 1e-4, (before, after)
 
 
+def test_clip_loss_with_gathered_caption_features_equals_encoding_them(batch_data, tokenizers):
+    """``caption_pos`` (each batch caption's row in the world's caption set) gives the same loss and gradient as
+    encoding the batch's captions again."""
+    tok, _ = tokenizers
+    arch = tc.tiny_clip_config(TINY_CLIP, resolution=RES, vocab_size=len(tok.vocab), bos=tok.vocab[tok.bos_token],
+                               eos=tok.eos_token_id)
+    clip = clip_from_config(arch, key=jax.random.PRNGKey(1))
+    every = [(c, i) for i, sp in enumerate(world.SPECIES) for c in world.captions_for(sp)]
+    row = {c: j for j, (c, _) in enumerate(every)}
+    captions = [str(c) for c in batch_data["caption"]]
+    batch = {"images": jnp.asarray(batch_data["images"]), "ids": jnp.asarray(tok(captions)),
+             "species": jnp.asarray(batch_data["species"], jnp.int32), "all_ids": jnp.asarray(tok([c for c, _ in every])),
+             "all_species": jnp.asarray([i for _, i in every], jnp.int32)}
+    gathered = {**batch, "caption_pos": jnp.asarray([row[c] for c in captions], jnp.int32)}
+    f = jax.value_and_grad(lambda p, b: tc.clip_loss_fn(clip, p, b, jax.random.PRNGKey(2))[0])
+    (l1, g1), (l2, g2) = f(clip.params, batch), f(clip.params, gathered)
+    np.testing.assert_allclose(float(l2), float(l1), rtol=1e-6)
+    for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-6)
+
+
 def test_diffusion_step_lowers_loss(batch_data, tokenizers):
     _, tok = tokenizers
     u_cfg = td.unet_config(TINY_IF, resolution=RES)

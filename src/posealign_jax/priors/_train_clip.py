@@ -117,16 +117,21 @@ def caption_set_loss(img: Float[Array, "B P"], txt: Float[Array, "B P"], caption
 def clip_loss_fn(clip: CLIP, params: Any, batch: dict, key: Array) -> tuple[Array, dict]:
     """The contrastive loss of one batch (images uint8 NHWC, caption ids, species labels), images augmented.
 
-    With ``batch["all_ids"]``/``batch["all_species"]`` (every caption of the world) it is :func:`caption_set_loss`.
+    With ``batch["all_ids"]``/``batch["all_species"]`` (every caption of the world) it is :func:`caption_set_loss`;
+    then ``batch["caption_pos"]`` (optional), each caption's row in ``all_ids``, takes the batch's text features from
+    that set's instead of encoding ``batch["ids"]`` again.
     """
     images = augment(batch["images"].astype(jnp.float32) / 255.0, key, shift=2, fill=0.5)
     model = clip.replace(params=params)
     img = model.encode_image(model.preprocess(images))
-    txt = model.encode_text(batch["ids"])
     if "all_ids" in batch:
-        loss = caption_set_loss(img, txt, model.encode_text(batch["all_ids"]), params["logit_scale"], batch["species"],
-                                batch["all_species"])
+        every = model.encode_text(batch["all_ids"])
+        # the batch's captions are rows of the world's caption set: gather them instead of encoding them again
+        # (the text tower is deterministic, so this is the same loss and gradient; ~17 % of a step on one core)
+        txt = every[batch["caption_pos"]] if "caption_pos" in batch else model.encode_text(batch["ids"])
+        loss = caption_set_loss(img, txt, every, params["logit_scale"], batch["species"], batch["all_species"])
     else:
+        txt = model.encode_text(batch["ids"])
         loss = contrastive_loss(img, txt, params["logit_scale"], batch["species"])
     return loss, {"logit_scale": jnp.exp(params["logit_scale"])}
 
@@ -235,17 +240,23 @@ def run(config: ClipTrainConfig, out_dir: str | os.PathLike, *, resume: bool = F
     n = len(images)
 
     train_species = train["species"].astype(np.int32)
-    extra = {}
+    extra, caption_pos = {}, None
     if config.caption_negatives:
         every = [(c, i) for i, s in enumerate(world.SPECIES) for c in world.captions_for(s)]
         extra = {"all_ids": tok([c for c, _ in every]), "all_species": np.array([i for _, i in every], np.int32)}
+        row = {c: j for j, (c, _) in enumerate(every)}
+        # each training caption's row in the world's caption set (None: a caption outside it, encoded as it is)
+        caption_pos = np.array([row[c] for c in captions], np.int32) if all(c in row for c in uniq) else None
 
     def batch_fn(i: int) -> dict:
         if config.balance_species:
             idx = balanced_indices(train_species, config.batch_size, i, seed=config.seed)
         else:
             idx = batch_indices(n, config.batch_size, i, seed=config.seed)
-        return {"images": images[idx], "ids": uniq_ids[cap_index[idx]], "species": train_species[idx], **extra}
+        out = {"images": images[idx], "ids": uniq_ids[cap_index[idx]], "species": train_species[idx], **extra}
+        if caption_pos is not None:
+            out["caption_pos"] = caption_pos[idx]
+        return out
 
     state = init_state(clip.params, optimizer, key=k_loop)
     if config.init_from:
