@@ -108,7 +108,7 @@ def test_clip_loss_with_gathered_caption_features_equals_encoding_them(batch_dat
              "species": jnp.asarray(batch_data["species"], jnp.int32), "all_ids": jnp.asarray(tok([c for c, _ in every])),
              "all_species": jnp.asarray([i for _, i in every], jnp.int32)}
     gathered = {**batch, "caption_pos": jnp.asarray([row[c] for c in captions], jnp.int32)}
-    f = jax.value_and_grad(lambda p, b: tc.clip_loss_fn(clip, p, b, jax.random.PRNGKey(2))[0])
+    f = jax.jit(jax.value_and_grad(lambda p, b: tc.clip_loss_fn(clip, p, b, jax.random.PRNGKey(2))[0]))
     (l1, g1), (l2, g2) = f(clip.params, batch), f(clip.params, gathered)
     np.testing.assert_allclose(float(l2), float(l1), rtol=1e-6)
     for a, b in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
