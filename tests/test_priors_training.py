@@ -55,13 +55,15 @@ def tokenizers():
 
 
 def _one_step_lowers(loss_fn, params, batch, *, lr=1e-3):
-    """Loss at the step's own key before and after one Adam step (``lr``) on a fixed batch."""
+    """Loss at the step's own key before and after one Adam step (``lr``) on a fixed batch (the loss jitted: one
+    compilation serves both evaluations, a jitted ``loss_fn`` is reused as it is)."""
     opt = optax.adam(lr)
     state = init_state(params, opt, key=jax.random.PRNGKey(3))
     _, sub = jax.random.split(state.key)
-    before = float(loss_fn(params, batch, sub)[0])
+    loss_j = loss_fn if hasattr(loss_fn, "lower") else jax.jit(loss_fn)
+    before = float(loss_j(params, batch, sub)[0])
     state2, metrics = make_train_step(loss_fn, opt)(state, batch)
-    after = float(loss_fn(state2.params, batch, sub)[0])
+    after = float(loss_j(state2.params, batch, sub)[0])
     assert np.isclose(float(metrics["loss"]), before, rtol=1e-5)
     assert int(state2.step) == 1
     return before, after
@@ -127,19 +129,21 @@ def test_diffusion_step_lowers_loss(batch_data, tokenizers):
     ids, mask = tok(list(batch_data["caption"]))
     e_ids, e_mask = tok([""])
     batch = {"images": jnp.asarray(batch_data["images"]), "ids": jnp.asarray(ids), "mask": jnp.asarray(mask)}
-    loss = lambda p, b, k: td.diffusion_loss(u_cfg, t_cfg, p, b, k, alphas_cumprod=schedule.alphas_cumprod,  # noqa: E731
-                                             caption_dropout=0.1, empty_ids=jnp.asarray(e_ids[0]),
-                                             empty_mask=jnp.asarray(e_mask[0]))
+    loss = jax.jit(lambda p, b, k: td.diffusion_loss(u_cfg, t_cfg, p, b, k, alphas_cumprod=schedule.alphas_cumprod,
+                                                     caption_dropout=0.1, empty_ids=jnp.asarray(e_ids[0]),
+                                                     empty_mask=jnp.asarray(e_mask[0])))
     before, after = _one_step_lowers(loss, params, batch)
     assert after < before - 1e-4, (before, after)
     # the high-noise weighting: the same timesteps and noise (same key), so the same unweighted ε-MSE; the weights
     # are ≥ 1, and 1 at a cap of 1 (the plain loss)
     key = jax.random.PRNGKey(5)
-    plain, aux = jax.jit(loss)(params, batch, key)
+    plain, aux = loss(params, batch, key)
     weighted, aux_w = jax.jit(lambda p, b, k: td.diffusion_loss(
         u_cfg, t_cfg, p, b, k, alphas_cumprod=schedule.alphas_cumprod, caption_dropout=0.1,
         empty_ids=jnp.asarray(e_ids[0]), empty_mask=jnp.asarray(e_mask[0]), high_noise_weight_cap=1000.0))(params, batch, key)
-    assert float(plain) == float(aux["eps_mse"])
+    # the weights are exactly 1 at a cap of 1 (test_high_noise_weight_...), so the loss is the plain ε-MSE up to
+    # the summation order of two separately fused means
+    np.testing.assert_allclose(float(plain), float(aux["eps_mse"]), rtol=1e-6)
     np.testing.assert_allclose(float(aux_w["eps_mse"]), float(plain), rtol=1e-6)
     assert float(weighted) >= float(plain)
 

@@ -360,8 +360,14 @@ def test_binned_renderer_equals_all_faces_when_no_pixel_is_full():
     a, b = f(R.render)(V), f(R.render_all_faces)(V)
     for name in ("rgb", "alpha", "depth", "normals"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=2e-5, err_msg=name)
-    ga = jax.grad(lambda V: jnp.sum(f(R.render)(V).rgb * wr) + jnp.sum(f(R.render)(V).alpha * wa))(V)
-    gb = jax.grad(lambda V: jnp.sum(f(R.render_all_faces)(V).rgb * wr) + jnp.sum(f(R.render_all_faces)(V).alpha * wa))(V)
+    def loss(fn):
+        def value(V):
+            out = f(fn)(V)
+            return jnp.sum(out.rgb * wr) + jnp.sum(out.alpha * wa)
+
+        return value
+
+    ga, gb = jax.jit(jax.grad(loss(R.render)))(V), jax.jit(jax.grad(loss(R.render_all_faces)))(V)
     np.testing.assert_allclose(ga, gb, rtol=1e-3, atol=1e-3 * float(jnp.abs(gb).max()))
 
 

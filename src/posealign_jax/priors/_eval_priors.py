@@ -19,8 +19,10 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
+from .._types import Array, Float, Int
 from . import world
 from ._cli import write_json
 from ._vocab import PROMPT_SUFFIX
@@ -251,28 +253,32 @@ def make_smoke_set(white: dict[str, np.ndarray], random_bg: dict[str, np.ndarray
 
 def smoke_metrics(tiny, smoke: dict[str, np.ndarray]) -> dict[str, float]:
     """Metrics of loaded tiny priors on a smoke set: evaluator accuracies, CLIP zero-shot top-1, IF ε-MSE at fixed noise."""
-    import jax.numpy as jnp
-
     from ._evaluator import classify
     from ._train_clip import zero_shot
 
     ls, lp = classify(tiny.evaluator, smoke["white"].astype(np.float32) / 255.0)
     clip = zero_shot(tiny.clip, smoke["random"], smoke["random_species"])
     x0 = jnp.asarray(smoke["white"], jnp.float32) / 127.5 - 1.0
-    n = x0.shape[0]
-    key = jax.random.PRNGKey(int(smoke["noise_seed"]))
-    k_t, k_e = jax.random.split(key)
-    T = tiny.schedule.alphas_cumprod.shape[0]
-    t = jax.random.randint(k_t, (n,), 0, T)
-    eps = jax.random.normal(k_e, x0.shape)
-    a = tiny.schedule.alphas_cumprod[t][:, None, None, None]
     ids, mask = tiny.text_encoder.tokenize([prompt_for(world.SPECIES[int(i)]) for i in smoke["white_species"]])
-    states = tiny.text_encoder.encode(ids, mask)
-    out = tiny.unet(jnp.sqrt(a) * x0 + jnp.sqrt(1.0 - a) * eps, t.astype(jnp.float32), states)[..., :3]
+    mse = _eps_mse(tiny.unet, tiny.text_encoder, tiny.schedule.alphas_cumprod, jnp.asarray(ids), jnp.asarray(mask), x0,
+                   jax.random.PRNGKey(int(smoke["noise_seed"])))
     return {"evaluator_species_accuracy": float(np.mean(ls.argmax(-1) == smoke["white_species"])),
             "evaluator_pose_accuracy": float(np.mean(lp.argmax(-1) == smoke["white_pose"])),
             "clip_zero_shot_top1": clip["zero_shot_top1"],
-            "if_eps_mse": float(jnp.mean((out - eps) ** 2)), "n_images": int(n)}
+            "if_eps_mse": float(mse), "n_images": int(x0.shape[0])}
+
+
+@jax.jit
+def _eps_mse(unet, text_encoder, alphas_cumprod: Float[Array, " T"], ids: Int[Array, "n L"], mask: Int[Array, "n L"],
+             x0: Float[Array, "n H W 3"], key: Array) -> Float[Array, ""]:
+    """The U-Net's ε-MSE on ``x0`` noised at uniform timesteps with noise drawn from ``key`` (one program)."""
+    k_t, k_e = jax.random.split(key)
+    t = jax.random.randint(k_t, (x0.shape[0],), 0, alphas_cumprod.shape[0])
+    eps = jax.random.normal(k_e, x0.shape)
+    a = alphas_cumprod[t][:, None, None, None]
+    states = text_encoder.encode(ids, mask)
+    out = unet(jnp.sqrt(a) * x0 + jnp.sqrt(1.0 - a) * eps, t.astype(jnp.float32), states)[..., :3]
+    return jnp.mean((out - eps) ** 2)
 
 
 def recommended_settings(config: EvalPriorsConfig, *, resolution: int) -> dict[str, Any]:
