@@ -220,8 +220,8 @@ def test_unet_sds_has_no_parameter_gradient_and_sharing_off_is_plain_sds(unet_ca
     off, _ = run(unet, x, jnp.float32(-jnp.inf), False)
     plain, _ = run(unet, x, jnp.float32(0.0), True)
     # float32 round-off of a U-Net run on a batch of 4 (target + reference) against one on 2: the same 1e-5, relative
-    # to the gradient's scale (|grad| reaches 76 here; an absolute 1e-5 failed on one thread, 9.7e-5 off, with any
-    # XLA optimisation level), four orders below what sharing changes (the last line)
+    # to the gradient's scale (|grad| reaches 76 here; an absolute 1e-5 failed on one thread, 9.7e-5 off, at LLVM -O2
+    # and -O1 alike), four orders below what sharing changes (the last line)
     scale = float(np.abs(np.asarray(plain.grad)).max())
     np.testing.assert_allclose(np.asarray(off.grad), np.asarray(plain.grad), rtol=1e-5, atol=1e-5 * scale)
     np.testing.assert_array_equal(np.asarray(off.noise), np.asarray(plain.noise))
