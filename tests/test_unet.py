@@ -33,6 +33,7 @@ from posealign_jax.models import (
 )
 from posealign_jax.models._attention import _query_chunk, _softmax_attention, _two_set_attention
 from posealign_jax.models._checkpoint import read_safetensors, write_safetensors
+from posealign_jax.models._conv import winograd_plan
 from posealign_jax.models._unet_blocks import timestep_embedding
 
 PARITY_RTOL = 1e-4  # acceptance: float32 parity with diffusers
@@ -94,8 +95,11 @@ SHARE_SMALL = {
     "addition_embed_type_num_heads": 2,
 }
 
+# wide enough that its 3×3 convolutions take the Winograd path on CPU at 16² with a batch of 4 (models/_conv.py)
+WIDE_WINOGRAD = {**IF_DUMMY, "block_out_channels": [128, 256], "cross_attention_dim": 256, "attention_head_dim": 64}
+
 CONFIGS = {"if_xl_tiny": IF_XL_TINY, "if_dummy": IF_DUMMY}
-ALL_CONFIGS = {**CONFIGS, "share_small": SHARE_SMALL}
+ALL_CONFIGS = {**CONFIGS, "share_small": SHARE_SMALL, "wide_winograd": WIDE_WINOGRAD}
 TEXT_LEN = 7
 
 
@@ -200,6 +204,15 @@ def test_parity_at_64px_where_attention_runs_chunked(built):
     case = built("if_dummy")
     x, t, text = inputs(IF_DUMMY, seed=8, batch=1, size=64)
     assert _query_chunk(32 * 32, 32 * 32 + TEXT_LEN) is not None
+    assert rel_err(jit_forward(case.unet, x, t, text), torch_forward(case.model, x, t, text)) <= PARITY_RTOL
+
+
+def test_parity_where_convolutions_run_winograd(built):
+    case = built("wide_winograd")
+    x, t, text = inputs(WIDE_WINOGRAD, seed=9, batch=4, size=16)
+    # both levels' 3×3 convolutions: 16² × 128 and 8² × 256 channels, batch 4
+    assert winograd_plan(x.shape[:3] + (128,), 128, (3, 3), jnp.float32) is not None
+    assert winograd_plan((4, 8, 8, 256), 256, (3, 3), jnp.float32) is not None
     assert rel_err(jit_forward(case.unet, x, t, text), torch_forward(case.model, x, t, text)) <= PARITY_RTOL
 
 

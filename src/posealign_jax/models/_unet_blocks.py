@@ -19,6 +19,7 @@ from posealign_jax._types import Array, Float
 
 from ._activations import gelu_erf
 from ._attention import Sharing, added_kv_attention, shared_added_kv_attention
+from ._conv import Conv2d
 from ._unet_config import UNetConfig
 
 __all__ = ["UNetModule", "timestep_embedding", "attention_layers"]
@@ -90,9 +91,8 @@ def _group_norm(groups: int, eps: float, name: str) -> GroupNorm:
     return GroupNorm(num_groups=groups, epsilon=eps, name=name)
 
 
-def _conv(features: int, kernel: int, name: str) -> nn.Conv:
-    p = (kernel - 1) // 2
-    return nn.Conv(features, (kernel, kernel), padding=((p, p), (p, p)), name=name)
+def _conv(features: int, kernel: int, name: str) -> Conv2d:
+    return Conv2d(features, kernel, name=name)
 
 
 def _upsample2x(x: Float[Array, "B H W C"]) -> Float[Array, "B H2 W2 C"]:

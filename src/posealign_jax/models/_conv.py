@@ -1,0 +1,162 @@
+"""2-D convolution of the U-Net: ``nn.Conv``'s parameters and results, with a Winograd path for wide 3×3 layers on CPU.
+
+XLA:CPU's direct 3×3 convolution runs at ~80 GFLOP/s on this project's AVX2 cores; torch's oneDNN is about as fast,
+and at IF-XL-like widths convolutions are 80 % of a U-Net forward. Winograd's F(2×2, 3×3) algorithm computes each
+2×2 output tile from a 4×4 input tile with 16 products instead of 36 — as 16 independent matrix products
+``(tiles × C) @ (C × O)`` on transformed tiles and weights — so it does 2.25× fewer multiplications. It pays on CPU
+when those products are large (many tiles, ≥ 128 channels) and its transformed tiles fit in cache; there the whole
+convolution is 1.3–1.8× faster (``benchmarks/RESULTS.md``). Elsewhere (narrow or low-resolution layers, other
+kernels, half precision, and on every non-CPU platform, whose own libraries pick their algorithms) it is XLA's
+convolution. Winograd changes float32 results by round-off (~2e-6 relative to the largest output), well inside the
+1e-4 parity with diffusers.
+
+The transforms (Lavin & Gray 2016, F(2, 3)):
+
+    Y = Aᵀ [ (G g Gᵀ) ⊙ (Bᵀ d B) ] A,   Bᵀ = [[1,0,-1,0],[0,1,1,0],[0,-1,1,0],[0,1,0,-1]],
+    G = [[1,0,0],[½,½,½],[½,-½,½],[0,0,1]],   Aᵀ = [[1,1,1,0],[0,1,-1,-1]],
+
+for the cross-correlation that deep-learning "convolution" is (``y_i = Σ_k d_{i+k} g_k``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from posealign_jax._types import Array, Float
+
+__all__ = ["Conv2d", "conv2d", "winograd_conv3x3", "winograd_plan"]
+
+_G = np.array([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]], np.float32)
+_GG = np.kron(_G, _G)  # (16, 9): U[4a + b] = Σ_kl G[a, k] G[b, l] g[3k + l]
+
+# Where Winograd pays on XLA:CPU (measured on one AVX2 core: benchmarks/RESULTS.md, "3×3 convolutions"): both channel
+# counts at least _MIN_CHANNELS, and at least _MIN_TILES 2×2 output tiles in the batch — or _MIN_TILES_SMALL_WEIGHTS
+# when the kernel has at most _SMALL_WEIGHTS entries per tap (below that the weight transform, 16·C·O floats written
+# per call, costs more than the products save). The channel floor also keeps the shipped tiny priors (≤ 96 channels)
+# on XLA's convolution, so their results do not depend on this path.
+_MIN_CHANNELS = 128
+_MIN_TILES = 256
+_MIN_TILES_SMALL_WEIGHTS = 64
+_SMALL_WEIGHTS = 1 << 19
+# Transformed tiles and products above _MAX_UNBANDED_BYTES are computed in bands of tile rows of at most _BAND_BYTES
+# each, so that they stay in cache — unless the transformed weights, which every band reads again, are more than half
+# as large as the tiles (at 32²×1408→1408 banding made Winograd 1.5× slower).
+_MAX_UNBANDED_BYTES = 32 << 20
+_BAND_BYTES = 6 << 20
+
+
+@dataclass(frozen=True)
+class WinogradPlan:
+    """How a convolution of a given shape runs: ``bands`` row bands of ``band_rows`` tile rows each."""
+
+    bands: int
+    band_rows: int
+
+
+def winograd_plan(shape: tuple[int, int, int, int], features: int, kernel: tuple[int, int], dtype) -> WinogradPlan | None:
+    """The Winograd plan for a stride-1, same-padded convolution of NHWC ``shape`` to ``features``, or None (XLA's)."""
+    b, h, w, c = shape
+    if tuple(kernel) != (3, 3) or jnp.dtype(dtype) != jnp.float32 or h % 2 or w % 2:
+        return None
+    tiles = b * (h // 2) * (w // 2)
+    min_tiles = _MIN_TILES_SMALL_WEIGHTS if c * features <= _SMALL_WEIGHTS else _MIN_TILES
+    if min(c, features) < _MIN_CHANNELS or tiles < min_tiles:
+        return None
+    rows = h // 2
+    row_bytes = 16 * b * (w // 2) * (c + features) * 4
+    weight_bytes = 16 * c * features * 4
+    if rows * row_bytes <= _MAX_UNBANDED_BYTES or 2 * weight_bytes > rows * row_bytes:
+        return WinogradPlan(bands=1, band_rows=rows)
+    band_rows = max([d for d in range(1, rows + 1) if rows % d == 0 and d * row_bytes <= _BAND_BYTES], default=1)
+    return WinogradPlan(bands=rows // band_rows, band_rows=band_rows)
+
+
+def _bt(d0, d1, d2, d3):
+    """``Bᵀ d`` for the four rows (or columns) of a 4-wide tile."""
+    return d0 - d2, d1 + d2, d2 - d1, d1 - d3
+
+
+def _input_tiles(xp: Float[Array, "B H2 W2 C"], rows: int, cols: int) -> Float[Array, "16 N C"]:
+    """``Bᵀ d B`` for every 4×4 input tile (stride 2) of the padded ``xp``, tiles flattened in (B, row, col) order."""
+    r = [xp[:, k : k + 2 * rows : 2] for k in range(4)]
+    out = []
+    for t in _bt(*r):
+        out += _bt(*[t[:, :, k : k + 2 * cols : 2] for k in range(4)])
+    return jnp.stack(out).reshape(16, -1, xp.shape[-1])
+
+
+def _output_tiles(m: Float[Array, "16 B R Q O"]) -> Float[Array, "B R2 Q2 O"]:
+    """``Aᵀ m A`` for every tile, the 2×2 output tiles interleaved back into an image."""
+    m = m.reshape(4, 4, *m.shape[1:])
+    r0, r1 = m[0] + m[1] + m[2], m[1] - m[2] - m[3]
+
+    def cols(r):
+        return jnp.stack([r[0] + r[1] + r[2], r[1] - r[2] - r[3]], axis=3)  # (B, R, Q, 2, O)
+
+    y = jnp.stack([cols(r0), cols(r1)], axis=2)  # (B, R, 2, Q, 2, O)
+    b, rows, _, q, _, o = y.shape
+    return y.reshape(b, 2 * rows, 2 * q, o)
+
+
+def winograd_conv3x3(x: Float[Array, "B H W C"], kernel: Float[Array, "3 3 C O"], plan: WinogradPlan) -> Float[Array, "B H W O"]:
+    """Stride-1, zero-padded 3×3 cross-correlation by Winograd F(2×2, 3×3), in ``plan``'s row bands (no bias)."""
+    b, h, w, c = x.shape
+    o = kernel.shape[-1]
+    hi = jax.lax.Precision.HIGHEST
+    u = jnp.dot(jnp.asarray(_GG, kernel.dtype), kernel.reshape(9, c * o), precision=hi).reshape(16, c, o)
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    cols = w // 2
+
+    def band(xs: Float[Array, "B R2p W2 C"]) -> Float[Array, "B R2 W O"]:
+        rows = (xs.shape[1] - 2) // 2
+        v = _input_tiles(xs, rows, cols)
+        m = jax.lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,))), precision=hi)  # (16, N, O)
+        return _output_tiles(m.reshape(16, b, rows, cols, o))
+
+    if plan.bands == 1:
+        return band(xp)
+    step = 2 * plan.band_rows
+
+    def one(i):
+        return band(jax.lax.dynamic_slice_in_dim(xp, i * step, step + 2, axis=1))
+
+    ys = jax.lax.map(one, jnp.arange(plan.bands))  # (bands, B, step, W, O)
+    return jnp.moveaxis(ys, 0, 1).reshape(b, h, w, o)
+
+
+def conv2d(x: Float[Array, "B H W C"], kernel: Float[Array, "k k C O"]) -> Float[Array, "B H W O"]:
+    """Stride-1, same-padded (odd ``k``) convolution, no bias: Winograd on CPU where it pays, else XLA's."""
+    kh, kw = kernel.shape[:2]
+    assert kh == kw and kh % 2 == 1, f"conv2d takes odd square kernels, got {kernel.shape[:2]}"
+    p = (kh - 1) // 2
+
+    def xla(x, kernel):
+        return jax.lax.conv_general_dilated(x, kernel, (1, 1), ((p, p), (p, p)),
+                                            dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+    plan = winograd_plan(x.shape, kernel.shape[-1], (kh, kw), jnp.result_type(x, kernel))
+    if plan is None:
+        return xla(x, kernel)
+    return jax.lax.platform_dependent(x, kernel, cpu=lambda x, k: winograd_conv3x3(x, k, plan), default=xla)
+
+
+class Conv2d(nn.Module):
+    """``nn.Conv(features, (k, k), padding=same)`` — the same parameters (``kernel`` k×k×C×O, ``bias``), initialisation
+    and results — computed by :func:`conv2d`."""
+
+    features: int
+    kernel_size: int
+
+    @nn.compact
+    def __call__(self, x: Float[Array, "B H W C"]) -> Float[Array, "B H W O"]:
+        k = self.kernel_size
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        dtype = jnp.result_type(x, kernel)
+        y = conv2d(x.astype(dtype), kernel.astype(dtype))
+        return y + bias.astype(dtype)
