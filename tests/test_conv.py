@@ -53,9 +53,11 @@ def test_plan_choices():
     assert winograd_plan((1, 64, 64, 384), 192, (3, 3), f32) == WinogradPlan(bands=8, band_rows=4)
     # transformed weights larger than the tiles: one band
     assert winograd_plan((1, 32, 32, 1408), 1408, (3, 3), f32) == WinogradPlan(bands=1, band_rows=16)
-    assert winograd_plan((1, 16, 16, 576), 576, (3, 3), f32) is not None  # 64 tiles, small weights
+    assert winograd_plan((1, 16, 16, 576), 576, (3, 3), f32) is not None  # 64 tiles, wide layer, small weights
+    assert winograd_plan((4, 16, 16, 128), 128, (3, 3), f32) is not None  # 256 tiles
     for shape, o, k, dt in [((1, 16, 16, 1152), 576, (3, 3), f32),  # 64 tiles, large weights
                             ((1, 8, 8, 768), 768, (3, 3), f32),  # 16 tiles
+                            ((4, 8, 8, 128), 128, (3, 3), f32),  # 64 tiles of a narrow layer
                             ((4, 32, 32, 96), 96, (3, 3), f32),  # narrow: the shipped tiny IF's widths
                             ((1, 64, 64, 192), 192, (1, 1), f32),  # not 3×3
                             ((1, 63, 64, 192), 192, (3, 3), f32),  # odd size
@@ -67,7 +69,7 @@ def test_conv2d_module_is_nn_conv():
     """Same parameters, initialisation and results as ``nn.Conv`` — exactly on XLA's path, to round-off on Winograd's,
     and under ``grad`` and ``vmap``."""
     key = jax.random.PRNGKey(3)
-    for shape, o, k, exact in [((2, 8, 8, 5), 7, 3, True), ((1, 6, 6, 4), 3, 1, True), ((1, 16, 16, 128), 128, 3, False)]:
+    for shape, o, k, exact in [((2, 8, 8, 5), 7, 3, True), ((1, 6, 6, 4), 3, 1, True), ((4, 16, 16, 128), 128, 3, False)]:
         assert (winograd_plan(shape, o, (k, k), jnp.float32) is None) == exact
         x = jax.random.normal(key, shape)
         ref, ours = nn.Conv(o, (k, k), padding=((k // 2, k // 2),) * 2), Conv2d(o, k)
@@ -87,7 +89,7 @@ def test_conv2d_module_is_nn_conv():
         gg = jax.jit(jax.grad(lambda p: jnp.sum(jnp.tanh(ours.apply(p, x)))))(params)
         for a, b in zip(jax.tree.leaves(gg), jax.tree.leaves(gw)):
             assert _rel(a, b) < 1e-5
-    xs = jax.random.normal(key, (2, 1, 16, 16, 128))
+    xs = jax.random.normal(key, (2, 4, 16, 16, 128))
     kern = jax.random.normal(key, (3, 3, 128, 128)) / 30
     got = jax.jit(jax.vmap(conv2d, in_axes=(0, None)))(xs, kern)
     for i in range(2):

@@ -210,9 +210,10 @@ def test_parity_at_64px_where_attention_runs_chunked(built):
 def test_parity_where_convolutions_run_winograd(built):
     case = built("wide_winograd")
     x, t, text = inputs(WIDE_WINOGRAD, seed=9, batch=4, size=16)
-    # both levels' 3×3 convolutions: 16² × 128 and 8² × 256 channels, batch 4
+    # the first level's 3×3 convolutions (16² × 128 channels, batch 4: 256 tiles) take the Winograd path, the second
+    # level's (8² × 256: 64 tiles) XLA's: both paths in one forward
     assert winograd_plan(x.shape[:3] + (128,), 128, (3, 3), jnp.float32) is not None
-    assert winograd_plan((4, 8, 8, 256), 256, (3, 3), jnp.float32) is not None
+    assert winograd_plan((4, 8, 8, 256), 256, (3, 3), jnp.float32) is None
     assert rel_err(jit_forward(case.unet, x, t, text), torch_forward(case.model, x, t, text)) <= PARITY_RTOL
 
 

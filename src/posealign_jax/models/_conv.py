@@ -35,13 +35,16 @@ _G = np.array([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.
 _GG = np.kron(_G, _G)  # (16, 9): U[4a + b] = Σ_kl G[a, k] G[b, l] g[3k + l]
 
 # Where Winograd pays on XLA:CPU (measured on one AVX2 core: benchmarks/RESULTS.md, "3×3 convolutions"): both channel
-# counts at least _MIN_CHANNELS, and at least _MIN_TILES 2×2 output tiles in the batch — or _MIN_TILES_SMALL_WEIGHTS
-# when the kernel has at most _SMALL_WEIGHTS entries per tap (below that the weight transform, 16·C·O floats written
-# per call, costs more than the products save). The channel floor also keeps the shipped tiny priors (≤ 96 channels)
-# on XLA's convolution, so their results do not depend on this path.
+# counts at least _MIN_CHANNELS and at least _MIN_TILES 2×2 output tiles in the batch — or only _MIN_TILES_WIDE for
+# layers with at least _WIDE channels each and at most _SMALL_WEIGHTS weights per tap (IF-XL-like 16² layers; with
+# more weights their transform, 16·C·O floats written per call, costs more than the products save). Narrower layers
+# with few tiles (8² × 128 at batch 4) win in isolation but not inside a whole forward (prior64 1.05× slower), so
+# they stay on XLA's convolution. The channel floor also keeps the shipped tiny priors (≤ 96 channels) on XLA's
+# convolution, so their results do not depend on this path.
 _MIN_CHANNELS = 128
 _MIN_TILES = 256
-_MIN_TILES_SMALL_WEIGHTS = 64
+_MIN_TILES_WIDE = 64
+_WIDE = 512
 _SMALL_WEIGHTS = 1 << 19
 # Transformed tiles and products above _MAX_UNBANDED_BYTES are computed in bands of tile rows of at most _BAND_BYTES
 # each, so that they stay in cache — unless the transformed weights, which every band reads again, are more than half
@@ -64,7 +67,8 @@ def winograd_plan(shape: tuple[int, int, int, int], features: int, kernel: tuple
     if tuple(kernel) != (3, 3) or jnp.dtype(dtype) != jnp.float32 or h % 2 or w % 2:
         return None
     tiles = b * (h // 2) * (w // 2)
-    min_tiles = _MIN_TILES_SMALL_WEIGHTS if c * features <= _SMALL_WEIGHTS else _MIN_TILES
+    wide = min(c, features) >= _WIDE and c * features <= _SMALL_WEIGHTS
+    min_tiles = _MIN_TILES_WIDE if wide else _MIN_TILES
     if min(c, features) < _MIN_CHANNELS or tiles < min_tiles:
         return None
     rows = h // 2
