@@ -1,6 +1,6 @@
 """2-D convolution of the U-Net: ``nn.Conv``'s parameters and results, with a Winograd path for wide 3×3 layers on CPU.
 
-XLA:CPU's direct 3×3 convolution ran at ~80 GFLOP/s on the AVX2 cores of earlier sessions' machines; torch's oneDNN about as fast,
+XLA:CPU's direct 3×3 convolution ran at ~80 GFLOP/s on the AVX2 cores of earlier sessions' machines; torch's oneDNN was about as fast,
 and at IF-XL-like widths convolutions are 80 % of a U-Net forward. Winograd's F(2×2, 3×3) algorithm computes each
 2×2 output tile from a 4×4 input tile with 16 products instead of 36 — as 16 independent matrix products
 ``(tiles × C) @ (C × O)`` on transformed tiles and weights — so it does 2.25× fewer multiplications. It pays on CPU
