@@ -19,6 +19,7 @@ from conftest import REPO
 from posealign_jax import pipeline as pl
 from posealign_jax.geometry import load_mesh, mesh_from_arrays, poisson_system, save_mesh
 from posealign_jax.pipeline._stage import _step
+from posealign_jax.priors._vocab import train_bpe
 from posealign_jax.render import RasterSettings
 
 VMAP_TOL = 1e-4  # acceptance: P prompts in one vmap == P single runs
@@ -54,19 +55,15 @@ def _spiece(folder):
 
 
 def _clip_bpe(folder) -> dict:
-    from tokenizers import Tokenizer, models, pre_tokenizers, trainers
-
-    tok = Tokenizer(models.BPE(end_of_word_suffix="</w>", unk_token="<|endoftext|>"))
-    tok.pre_tokenizer = pre_tokenizers.Sequence([pre_tokenizers.Whitespace(), pre_tokenizers.ByteLevel(add_prefix_space=False)])
-    trainer = trainers.BpeTrainer(vocab_size=300, special_tokens=["<|startoftext|>", "<|endoftext|>"],
-                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), end_of_word_suffix="</w>", show_progress=False)
-    tok.train_from_iterator(SENTENCES * 3, trainer)
-    model = json.loads(tok.to_str())["model"]
-    merges = [m if isinstance(m, str) else " ".join(m) for m in model["merges"]]
-    (folder / "vocab.json").write_text(json.dumps(model["vocab"]))
-    (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(merges) + "\n")
+    # The package's deterministic BPE, not the `tokenizers` trainer: that one breaks ties in hash order, so its
+    # vocabulary — and with it every embedding and loss below — changed from one process to the next, and one
+    # draw in several full suites put test_three_prompts_in_one_vmap_equal_three_single_runs[2] past VMAP_TOL
+    # (1.79e-4; see the test).
+    vocab, merges = train_bpe(SENTENCES)
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(" ".join(m) for m in merges) + "\n")
     (folder / "tokenizer_config.json").write_text(json.dumps({"model_max_length": TEXT_LEN}))
-    return model["vocab"]
+    return vocab
 
 
 @pytest.fixture(scope="module")
@@ -195,6 +192,11 @@ def test_zero_steps_give_back_the_input_mesh_in_its_frame(world, tmp_path):
 # --- one vmap over prompts == single runs; no recompilation --------------------------------------------------------
 
 
+# The batched and single programs round differently (measured: 2e-9 to 2e-8 x scale apart here). Two Adam steps
+# from the tiny random models are sensitive to the last bit of their input: 1-ulp perturbations of the Stage II start
+# moved prompt 1's result by 6e-5 x scale in 3 of 8 tries (1e-7 in the others), and with the earlier
+# hash-order vocabulary one process in several drew inputs where the vmap/single rounding went past VMAP_TOL. The
+# inputs are now the same in every process (see _clip_bpe), so this test's outcome no longer varies between runs.
 @pytest.mark.parametrize("stage", [1, 2])
 def test_three_prompts_in_one_vmap_equal_three_single_runs(world, stage):
     before = _step._cache_size()
