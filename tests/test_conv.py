@@ -49,8 +49,10 @@ def test_winograd_gradients(x64):
 def test_plan_choices():
     f32 = jnp.float32
     assert winograd_plan((1, 64, 64, 192), 192, (3, 3), f32) == WinogradPlan(bands=1, band_rows=32)
-    # 37.7 MB of transformed tiles and products: banded, each band ≤ 6 MB
-    assert winograd_plan((1, 64, 64, 384), 192, (3, 3), f32) == WinogradPlan(bands=8, band_rows=4)
+    # 37.7 MB of transformed tiles and products (IF-XL-like layers at batch 1): one band
+    assert winograd_plan((1, 64, 64, 384), 192, (3, 3), f32) == WinogradPlan(bands=1, band_rows=32)
+    # IF-I-XL's 64² × 704 at batch 4: 352 MiB of tiles and products, banded to bound memory, each band ≤ 128 MiB
+    assert winograd_plan((4, 64, 64, 704), 704, (3, 3), f32) == WinogradPlan(bands=4, band_rows=8)
     # transformed weights larger than the tiles: one band
     assert winograd_plan((1, 32, 32, 1408), 1408, (3, 3), f32) == WinogradPlan(bands=1, band_rows=16)
     assert winograd_plan((1, 16, 16, 576), 576, (3, 3), f32) is not None  # 64 tiles, wide layer, small weights

@@ -4,9 +4,8 @@ XLA:CPU's direct 3×3 convolution ran at ~80 GFLOP/s on the AVX2 cores of earlie
 and at IF-XL-like widths convolutions are 80 % of a U-Net forward. Winograd's F(2×2, 3×3) algorithm computes each
 2×2 output tile from a 4×4 input tile with 16 products instead of 36 — as 16 independent matrix products
 ``(tiles × C) @ (C × O)`` on transformed tiles and weights — so it does 2.25× fewer multiplications. It pays on CPU
-when those products are large (many tiles, ≥ 128 channels) and its transformed tiles fit in cache; there the whole
-convolution was 1.3–1.8× faster on the machine the rule was tuned on, and 0.65–1.6× on an AVX-512 machine, where the
-row bands cost time (``benchmarks/RESULTS.md``, "3×3 convolutions"). Elsewhere (narrow or low-resolution layers, other
+when those products are large (many tiles, ≥ 128 channels); there the whole convolution was 1.3–1.8× faster on one
+machine and up to 1.7× on an AVX-512 one (``benchmarks/RESULTS.md``, "3×3 convolutions"). Elsewhere (narrow or low-resolution layers, other
 kernels, half precision, and on every non-CPU platform, whose own libraries pick their algorithms) it is XLA's
 convolution. Winograd changes float32 results by round-off (~2e-6 relative to the largest output), well inside the
 1e-4 parity with diffusers.
@@ -36,7 +35,7 @@ _G = np.array([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.
 _GG = np.kron(_G, _G)  # (16, 9): U[4a + b] = Σ_kl G[a, k] G[b, l] g[3k + l]
 
 # Where Winograd pays on XLA:CPU (tuned on one core of the eleventh session's machine: benchmarks/RESULTS.md, "3×3
-# convolutions", which also records an AVX-512 machine where the bands below are slower than one band): both channel
+# convolutions"; the bands below were re-tuned on an AVX-512 machine): both channel
 # counts at least _MIN_CHANNELS and at least _MIN_TILES 2×2 output tiles in the batch — or only _MIN_TILES_WIDE for
 # layers with at least _WIDE channels each and at most _SMALL_WEIGHTS weights per tap (IF-XL-like 16² layers; with
 # more weights their transform, 16·C·O floats written per call, costs more than the products save). Narrower layers
@@ -48,11 +47,13 @@ _MIN_TILES = 256
 _MIN_TILES_WIDE = 64
 _WIDE = 512
 _SMALL_WEIGHTS = 1 << 19
-# Transformed tiles and products above _MAX_UNBANDED_BYTES are computed in bands of tile rows of at most _BAND_BYTES
-# each, so that they stay in cache — unless the transformed weights, which every band reads again, are more than half
-# as large as the tiles (at 32²×1408→1408 banding made Winograd 1.5× slower).
-_MAX_UNBANDED_BYTES = 32 << 20
-_BAND_BYTES = 6 << 20
+# Row bands bound memory, not cache misses: transformed tiles and products above _MAX_UNBANDED_BYTES are computed in
+# bands of tile rows of at most _BAND_BYTES each — unless the transformed weights, which every band reads again, are
+# more than half as large as the tiles. Cache-sized bands (6 MiB, the first rule) were slower than one band on every
+# layer timed on the AVX-512 machine (IF-I-XL's 64²×704: 915 ms in 16 bands, 616 ms in one, XLA 764 ms; whole
+# IF-XL-like forwards 3–16 % slower); bands of ≤ 128 MiB were within noise of one band even at 352 MiB of tiles.
+_MAX_UNBANDED_BYTES = 256 << 20
+_BAND_BYTES = 128 << 20
 
 
 @dataclass(frozen=True)
