@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from bench_models import median_interleaved
 
-from posealign_jax.models._conv import WinogradPlan, winograd_conv3x3, winograd_plan
+from posealign_jax.models._conv import WinogradPlan, banded_plan, winograd_conv3x3, winograd_plan
 
 # (batch, size, in channels, out channels)
 SHAPES = [(1, 64, 704, 704), (4, 64, 704, 704), (4, 64, 384, 192), (2, 64, 640, 640)]
@@ -38,8 +38,7 @@ def main() -> None:
         rows, row_bytes = s // 2, 16 * b * (s // 2) * (c + o) * 4
         plans = {"plan": winograd_plan(x.shape, o, (3, 3), jnp.float32) or WinogradPlan(1, rows), "one": WinogradPlan(1, rows)}
         for mb in (64, 128):
-            br = max([d for d in range(1, rows + 1) if rows % d == 0 and d * row_bytes <= (mb << 20)], default=1)
-            plans[mb] = WinogradPlan(rows // br, br)
+            plans[mb] = banded_plan(rows, row_bytes, mb << 20)
         fns = {"xla": jax.jit(_xla)} | {n: jax.jit(lambda x, k, p=p: winograd_conv3x3(x, k, p)) for n, p in plans.items()}
         med = median_interleaved({n: (lambda f=f: jax.block_until_ready(f(x, k))) for n, f in fns.items()}, repeats=args.repeats)
         ms = " | ".join(f"{1000 * med[n]:.0f}" for n in ("xla", "plan", "one", 64, 128))

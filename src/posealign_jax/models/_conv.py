@@ -79,7 +79,12 @@ def winograd_plan(shape: tuple[int, int, int, int], features: int, kernel: tuple
     weight_bytes = 16 * c * features * 4
     if rows * row_bytes <= _MAX_UNBANDED_BYTES or 2 * weight_bytes > rows * row_bytes:
         return WinogradPlan(bands=1, band_rows=rows)
-    band_rows = max([d for d in range(1, rows + 1) if rows % d == 0 and d * row_bytes <= _BAND_BYTES], default=1)
+    return banded_plan(rows, row_bytes, _BAND_BYTES)
+
+
+def banded_plan(rows: int, row_bytes: int, band_bytes: int) -> WinogradPlan:
+    """The fewest equal bands of ``rows`` tile rows (``row_bytes`` each) with at most ``band_bytes`` per band."""
+    band_rows = max([d for d in range(1, rows + 1) if rows % d == 0 and d * row_bytes <= band_bytes], default=1)
     return WinogradPlan(bands=rows // band_rows, band_rows=band_rows)
 
 
