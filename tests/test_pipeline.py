@@ -56,8 +56,8 @@ def _spiece(folder):
 
 def _clip_bpe(folder) -> dict:
     # The package's deterministic BPE, not the `tokenizers` trainer: that one breaks ties in hash order, so its
-    # vocabulary — and with it every embedding and loss below — changed from one process to the next, and one
-    # draw in several full suites put test_three_prompts_in_one_vmap_equal_three_single_runs[2] past VMAP_TOL
+    # vocabulary — and with it every embedding and loss below — changed from one process to the next: the likely
+    # reason one full suite in several put test_three_prompts_in_one_vmap_equal_three_single_runs[2] past VMAP_TOL
     # (1.79e-4; see the test).
     vocab, merges = train_bpe(SENTENCES)
     (folder / "vocab.json").write_text(json.dumps(vocab))
@@ -194,9 +194,9 @@ def test_zero_steps_give_back_the_input_mesh_in_its_frame(world, tmp_path):
 
 # The batched and single programs round differently (measured: 2e-9 to 2e-8 x scale apart here). Two Adam steps
 # from the tiny random models are sensitive to the last bit of their input: 1-ulp perturbations of the Stage II start
-# moved prompt 1's result by 6e-5 x scale in 3 of 8 tries (1e-7 in the others), and with the earlier
-# hash-order vocabulary one process in several drew inputs where the vmap/single rounding went past VMAP_TOL. The
-# inputs are now the same in every process (see _clip_bpe), so this test's outcome no longer varies between runs.
+# moved prompt 1's result by 6e-5 x scale in 3 of 8 tries (1e-7 in the others; up to 1.5e-4 under an earlier
+# process's vocabulary). With the hash-order vocabulary each process tested other inputs, likely why one suite in
+# several failed here; the inputs are now the same in every process (see _clip_bpe).
 @pytest.mark.parametrize("stage", [1, 2])
 def test_three_prompts_in_one_vmap_equal_three_single_runs(world, stage):
     before = _step._cache_size()
