@@ -532,3 +532,68 @@ def test_clip_run_keeps_its_tokenizer_across_resume_and_warm_start(batch_data, t
     wider = dataclasses.replace(cfg, width=2 * cfg.width, init_from=str(tmp_path / "snap"))
     with pytest.raises(ValueError, match="another architecture"):
         tc.run(wider, tmp_path / "e", data=batch_data, progress=False)
+
+
+def test_moving_average_of_the_parameters_steps_and_resumes(tmp_path):
+    """``ema ← d·ema + (1 − d)·params`` after each update, from the initial parameters; a checkpoint carries it,
+    so a resumed run's average is the uninterrupted run's; a run without one keeps checkpoints without it."""
+    from posealign_jax.priors._training import adamw, load_checkpoint, train_loop
+
+    d = 0.75
+    opt = adamw(learning_rate=0.1, steps=4, warmup=1, weight_decay=0.0)
+    loss = lambda p, b, k: (jnp.sum((p["w"] - b["target"]) ** 2), {})  # noqa: E731
+    batch = lambda i: {"target": np.arange(3, dtype=np.float32) + i}  # noqa: E731
+    step = make_train_step(loss, opt, ema_decay=d)
+    start = init_state({"w": jnp.zeros(3)}, opt, key=jax.random.PRNGKey(0), ema=True)
+    state, trajectory = start, [np.zeros(3)]
+    for i in range(4):
+        state, _ = step(state, {k: jnp.asarray(v) for k, v in batch(i).items()})
+        trajectory.append(np.asarray(state.params["w"]))
+    expect = trajectory[0]
+    for p in trajectory[1:]:
+        expect = d * expect + (1 - d) * p
+    np.testing.assert_allclose(np.asarray(state.ema["w"]), expect, rtol=1e-6)
+    assert not np.allclose(expect, trajectory[-1], rtol=1e-2)  # the average lags the parameters
+
+    full, _ = train_loop(step, start, batch, steps=4, out_dir=tmp_path / "full", fingerprint={"r": 1}, progress=False)
+    train_loop(step, start, batch, steps=4, out_dir=tmp_path / "cut", fingerprint={"r": 1}, progress=False, stop_after=2)
+    resumed, _ = train_loop(step, start, batch, steps=4, out_dir=tmp_path / "cut", fingerprint={"r": 1}, progress=False,
+                            resume=True)
+    np.testing.assert_array_equal(np.asarray(full.ema["w"]), np.asarray(resumed.ema["w"]))
+    np.testing.assert_array_equal(np.asarray(full.ema["w"]), np.asarray(state.ema["w"]))
+    with np.load(tmp_path / "full" / "checkpoint" / "state.npz") as z:
+        assert "['ema']['w']" in z.files
+    plain = init_state({"w": jnp.zeros(3)}, opt, key=jax.random.PRNGKey(0))
+    train_loop(make_train_step(loss, opt), plain, batch, steps=2, out_dir=tmp_path / "plain", fingerprint={"r": 2},
+               progress=False)
+    with np.load(tmp_path / "plain" / "checkpoint" / "state.npz") as z:
+        assert not any("ema" in f for f in z.files)
+    assert load_checkpoint(tmp_path / "plain" / "checkpoint", plain)[0].ema is None
+
+    with pytest.raises(ValueError, match=r"ema_decay must be in \[0, 1\)"):
+        make_train_step(loss, opt, ema_decay=1.0)
+    with pytest.raises(ValueError, match="keeps no moving average"):
+        make_train_step(loss, opt, ema_decay=0.5)(plain, {k: jnp.asarray(v) for k, v in batch(0).items()})
+    with pytest.raises(ValueError, match="ema_decay must be in"):
+        td.DiffusionTrainConfig(ema_decay=1.5)
+
+
+@pytest.mark.slow  # compiles the tiny IF's training step: ~1 min of this CPU
+def test_tiny_if_run_exports_the_moving_average(batch_data, tmp_path):
+    """``ema_decay > 0``: snapshot/ is the checkpoint's average, snapshot_raw/ its parameters; resume keeps both."""
+    from posealign_jax.models import load_unet
+
+    cfg = dataclasses.replace(TINY_IF, steps=3, checkpoint_every=1, log_every=1, ema_decay=0.5, learning_rate=1e-2,
+                              warmup=1)
+    data = {k: v for k, v in batch_data.items()}
+    td.run(cfg, tmp_path / "full", data=data, progress=False)
+    td.run(cfg, tmp_path / "cut", data=data, progress=False, stop_after=1)
+    td.run(cfg, tmp_path / "cut", data=data, progress=False, resume=True)
+    leaves = lambda p: [np.asarray(x) for x in jax.tree_util.tree_leaves(load_unet(p).params)]  # noqa: E731
+    avg, raw = leaves(tmp_path / "full" / "snapshot" / "unet"), leaves(tmp_path / "full" / "snapshot_raw" / "unet")
+    assert any(not np.array_equal(a, b) for a, b in zip(avg, raw))
+    for a, b in zip(avg, leaves(tmp_path / "cut" / "snapshot" / "unet")):
+        np.testing.assert_array_equal(a, b)
+    with np.load(tmp_path / "full" / "checkpoint" / "state.npz") as z:
+        ema = {f: z[f] for f in z.files if f.startswith("['ema']['unet']")}
+    assert len(ema) == len(avg)

@@ -70,6 +70,12 @@ class DiffusionTrainConfig:
         x₀ it implies (x₀ = (x_t − √(1−ᾱ)ε)/√ᾱ), capped. The plain ε-MSE barely penalises a bad x₀ at the
         highest timesteps (an x₀ error e costs ᾱ/(1−ᾱ)·e², 2.4e-4·e² at t = 990), where ancestral sampling decides
         the layout. 1 (the default) is the plain ε-MSE.
+      ema_decay: d > 0 keeps an exponential moving average of the parameters, ``ema ← d·ema + (1 − d)·params``
+        after every step, starting at the initial (or warm-start) parameters; the exported ``snapshot/`` then holds
+        the average and ``snapshot_raw/`` the last step's parameters. 0 (the default): no average, ``snapshot/``
+        holds the last step's parameters. Diffusion models are usually sampled from such an average (DDPM,
+        IF); the tiny IF's held-out samples swung by up to 0.5 per prompt between checkpoints 250 steps apart
+        (experiments/RESULTS.md, seventh session), which an average over ~1/(1 − d) steps damps.
     """
 
     data: str = "experiments/_work/data/prior_white"
@@ -96,6 +102,11 @@ class DiffusionTrainConfig:
     init_from: str = ""
     balance_species: bool = False
     high_noise_weight_cap: float = 1.0
+    ema_decay: float = 0.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"DiffusionTrainConfig.ema_decay must be in [0, 1) (0: no moving average), got {self.ema_decay}")
 
 
 def unet_config(config: DiffusionTrainConfig, *, resolution: int) -> UNetConfig:
@@ -296,7 +307,8 @@ def run(config: DiffusionTrainConfig, out_dir: str | os.PathLike, *, resume: boo
     loss = partial(diffusion_loss, u_cfg, t_cfg, alphas_cumprod=schedule.alphas_cumprod,
                    caption_dropout=config.caption_dropout, empty_ids=jnp.asarray(e_ids[0]), empty_mask=jnp.asarray(e_mask[0]),
                    high_noise_weight_cap=config.high_noise_weight_cap)
-    step = make_train_step(loss, optimizer)
+    keep_ema = config.ema_decay > 0.0
+    step = make_train_step(loss, optimizer, ema_decay=config.ema_decay if keep_ema else None)
     n = len(images)
     train_species = np.asarray(train["species"]).astype(np.int32) if config.balance_species else None
 
@@ -310,19 +322,26 @@ def run(config: DiffusionTrainConfig, out_dir: str | os.PathLike, *, resume: boo
     state = init_state(params, optimizer, key=k_loop)
     if config.init_from:
         state = state._replace(params=warm_start(config.init_from, state, tok))
+    if keep_ema:  # the average starts at the parameters the run starts from (random or warm-started)
+        state = state._replace(ema=jax.tree_util.tree_map(jnp.array, state.params))
     state, history = train_loop(step, state, batch_fn, steps=config.steps, out_dir=out, fingerprint=config,
                                 checkpoint_every=config.checkpoint_every, log_every=config.log_every, resume=resume,
                                 stop_after=stop_after, desc="tiny IF", progress=progress)
     write_json(out / "history.json", history)
-    unet = UNet(u_cfg, state.params["unet"])
-    t5 = T5Encoder(params=state.params["text_encoder"], config=t_cfg, tokenizer=tok)
+    exported = state.ema if keep_ema else state.params
+    unet = UNet(u_cfg, exported["unet"])
+    t5 = T5Encoder(params=exported["text_encoder"], config=t_cfg, tokenizer=tok)
     result: dict[str, Any] = {
         "step": int(state.step), "steps": config.steps, "n_train_images": n,
+        "snapshot": "moving average of the parameters" if keep_ema else "the last step's parameters",
         "unet_parameters": int(sum(np.size(x) for x in jax.tree_util.tree_leaves(state.params["unet"]))),
         "text_encoder_parameters": int(sum(np.size(x) for x in jax.tree_util.tree_leaves(state.params["text_encoder"]))),
         "final_loss_mean_last_100_steps": _tail_mean(history, 100),
     }
     save_snapshot(out / "snapshot", unet, t5, scheduler_config(config))
+    if keep_ema:
+        save_snapshot(out / "snapshot_raw", UNet(u_cfg, state.params["unet"]),
+                      T5Encoder(params=state.params["text_encoder"], config=t_cfg, tokenizer=tok), scheduler_config(config))
     write_json(out / "metrics.json", result)
     write_json(out / "config.json", config)
     return result

@@ -4,7 +4,8 @@ A run is a pure ``step(state, batch) -> (state, metrics)`` (jitted once) driven 
 batches that are a function of the step alone (:func:`batch_indices`: one seeded permutation per epoch), so the
 data position is the step and ``--resume`` from a checkpoint ends exactly where an uninterrupted run would.
 A checkpoint (``checkpoint/state.npz`` + ``checkpoint/meta.json``, each written to a temporary file and renamed)
-holds the parameters, the optimiser state, the step, the PRNG key, the data position and the loss history.
+holds the parameters, the optimiser state, the step, the PRNG key, the parameters' moving average when the run
+keeps one, the data position and the loss history.
 JAX runs the step on its default device: a GPU when one is present, else the CPU.
 """
 
@@ -28,17 +29,22 @@ CHECKPOINT = "checkpoint"
 
 
 class TrainState(NamedTuple):
-    """Everything a step changes: step count, parameters, optimiser state and the PRNG key (raw uint32)."""
+    """Everything a step changes: step count, parameters, optimiser state, the PRNG key (raw uint32) and, when the
+    run keeps one, the exponential moving average of the parameters (``None`` otherwise: no arrays, so the
+    checkpoints of runs without it are unchanged)."""
 
     step: Int[Array, ""]
     params: Any
     opt_state: Any
     key: Array
+    ema: Any = None
 
 
-def init_state(params: Any, optimizer, *, key: Array) -> TrainState:
-    """The state before the first step (``key``: a raw ``jax.random.PRNGKey``)."""
-    return TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params), jnp.asarray(key, jnp.uint32))
+def init_state(params: Any, optimizer, *, key: Array, ema: bool = False) -> TrainState:
+    """The state before the first step (``key``: a raw ``jax.random.PRNGKey``; ``ema``: keep a moving average of
+    the parameters, starting at ``params``)."""
+    avg = jax.tree_util.tree_map(jnp.array, params) if ema else None
+    return TrainState(jnp.zeros((), jnp.int32), params, optimizer.init(params), jnp.asarray(key, jnp.uint32), avg)
 
 
 def batch_indices(n: int, batch_size: int, step: int, *, seed: int) -> np.ndarray:
@@ -105,12 +111,13 @@ def load_checkpoint(folder: str | os.PathLike, like: TrainState) -> tuple[TrainS
 
 
 def warm_start_params(run_dir: str | os.PathLike, like: TrainState) -> Any:
-    """The parameters stored in ``run_dir/checkpoint``, shaped like ``like.params`` (its optimiser state is ignored).
+    """The parameters stored in ``run_dir/checkpoint``, shaped like ``like.params`` (its optimiser state and any
+    moving average are ignored: the average of a run is in its exported snapshot, which a warm start can also take).
 
     Raises:
       ValueError: no checkpoint there, or one of another architecture (names the first mismatched array).
     """
-    state, _ = load_checkpoint(Path(run_dir) / CHECKPOINT, like)
+    state, _ = load_checkpoint(Path(run_dir) / CHECKPOINT, like._replace(ema=None))
     return state.params
 
 
@@ -201,13 +208,21 @@ def train_loop(
     return state, history
 
 
-def make_train_step(loss_fn: Callable[[Any, dict, Array], tuple[Array, dict]], optimizer) -> Callable:
+def make_train_step(loss_fn: Callable[[Any, dict, Array], tuple[Array, dict]], optimizer, *,
+                    ema_decay: float | None = None) -> Callable:
     """The jitted optax step of ``loss_fn(params, batch, key) -> (loss, aux metrics)``.
 
     The state's key is split once per step (one half kept, one given to ``loss_fn``), so a run is a pure function
-    of its initial state and its batches.
+    of its initial state and its batches. With ``ema_decay`` d the state's moving average becomes
+    ``d · ema + (1 − d) · params`` after each update (the state must carry one: :func:`init_state` with ``ema``).
+
+    Raises:
+      ValueError: ``ema_decay`` outside [0, 1).
     """
     import optax
+
+    if ema_decay is not None and not 0.0 <= ema_decay < 1.0:
+        raise ValueError(f"ema_decay must be in [0, 1), got {ema_decay}")
 
     @jax.jit
     def step(state: TrainState, batch: dict) -> tuple[TrainState, dict]:
@@ -216,7 +231,13 @@ def make_train_step(loss_fn: Callable[[Any, dict, Array], tuple[Array, dict]], o
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
         metrics = {"loss": loss, "grad_norm": optax.tree.norm(grads), **aux}
-        return TrainState(state.step + 1, params, opt_state, key), metrics
+        ema = state.ema
+        if ema_decay is not None:
+            if ema is None:
+                raise ValueError("make_train_step(ema_decay=...): the state keeps no moving average; "
+                                 "make it with init_state(..., ema=True)")
+            ema = jax.tree_util.tree_map(lambda e, p: ema_decay * e + (1.0 - ema_decay) * p, ema, params)
+        return TrainState(state.step + 1, params, opt_state, key, ema), metrics
 
     return step
 
