@@ -585,15 +585,19 @@ def test_tiny_if_run_exports_the_moving_average(batch_data, tmp_path):
 
     cfg = dataclasses.replace(TINY_IF, steps=3, checkpoint_every=1, log_every=1, ema_decay=0.5, learning_rate=1e-2,
                               warmup=1)
-    data = {k: v for k, v in batch_data.items()}
-    td.run(cfg, tmp_path / "full", data=data, progress=False)
-    td.run(cfg, tmp_path / "cut", data=data, progress=False, stop_after=1)
-    td.run(cfg, tmp_path / "cut", data=data, progress=False, resume=True)
-    leaves = lambda p: [np.asarray(x) for x in jax.tree_util.tree_leaves(load_unet(p).params)]  # noqa: E731
+    td.run(cfg, tmp_path / "full", data=batch_data, progress=False)
+    td.run(cfg, tmp_path / "cut", data=batch_data, progress=False, stop_after=1)
+    td.run(cfg, tmp_path / "cut", data=batch_data, progress=False, resume=True)
+
+    def leaves(folder):
+        flat = jax.tree_util.tree_flatten_with_path(load_unet(folder).params)[0]
+        return {jax.tree_util.keystr(k): np.asarray(v) for k, v in flat}
+
     avg, raw = leaves(tmp_path / "full" / "snapshot" / "unet"), leaves(tmp_path / "full" / "snapshot_raw" / "unet")
-    assert any(not np.array_equal(a, b) for a, b in zip(avg, raw))
-    for a, b in zip(avg, leaves(tmp_path / "cut" / "snapshot" / "unet")):
-        np.testing.assert_array_equal(a, b)
+    assert any(not np.array_equal(avg[k], raw[k]) for k in avg)
+    cut = leaves(tmp_path / "cut" / "snapshot" / "unet")
     with np.load(tmp_path / "full" / "checkpoint" / "state.npz") as z:
-        ema = {f: z[f] for f in z.files if f.startswith("['ema']['unet']")}
-    assert len(ema) == len(avg)
+        for k in avg:
+            np.testing.assert_array_equal(avg[k], cut[k])
+            np.testing.assert_array_equal(avg[k], z["['ema']['unet']" + k])
+            np.testing.assert_array_equal(raw[k], z["['params']['unet']" + k])
