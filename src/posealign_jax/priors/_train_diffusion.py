@@ -319,11 +319,10 @@ def run(config: DiffusionTrainConfig, out_dir: str | os.PathLike, *, resume: boo
             idx = batch_indices(n, config.batch_size, i, seed=config.seed)
         return {"images": images[idx], "ids": uniq_ids[cap_index[idx]], "mask": uniq_mask[cap_index[idx]]}
 
-    state = init_state(params, optimizer, key=k_loop)
     if config.init_from:
-        state = state._replace(params=warm_start(config.init_from, state, tok))
-    if keep_ema:  # the average starts at the parameters the run starts from (random or warm-started)
-        state = state._replace(ema=jax.tree_util.tree_map(jnp.array, state.params))
+        params = warm_start(config.init_from, init_state(params, optimizer, key=k_loop), tok)
+    # the average (when kept) starts at the parameters the run starts from, random or warm-started
+    state = init_state(params, optimizer, key=k_loop, ema=keep_ema)
     state, history = train_loop(step, state, batch_fn, steps=config.steps, out_dir=out, fingerprint=config,
                                 checkpoint_every=config.checkpoint_every, log_every=config.log_every, resume=resume,
                                 stop_after=stop_after, desc="tiny IF", progress=progress)
