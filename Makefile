@@ -16,8 +16,13 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install -q --no-deps 'lpips==0.1.4'
 	touch $(STAMP)
 
+# The suite runs in TEST_WORKERS processes (pytest-xdist), a test file per process at a time (`--dist loadfile`),
+# so a file's module fixtures and its compiled functions stay shared; 2 matches the 2-core machines it is sized for.
+# TEST_WORKERS=0 runs it in this one process.
+TEST_WORKERS ?= 2
+
 test: $(STAMP)
-	$(PY) -m pytest -q -m "not slow" --durations=30
+	$(PY) -m pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile --durations=30
 
 # The embedded default job (a sitting teddy bear -> "a giraffe", "a horse", "a pig" with the tiny priors) into
 # runs/demo; --overwrite replaces only a folder this tool wrote, so a second `make demo` starts afresh.
@@ -25,7 +30,7 @@ demo: $(STAMP)
 	$(PY) -m posealign_jax.run --out runs/demo --overwrite
 
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -m slow -n $(TEST_WORKERS) --dist loadfile
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_poisson.py
