@@ -14,8 +14,9 @@ onto the range of ``L``, which makes the pinned solve the exact least-squares so
 the pinned solve (zero at the pinned vertices) and ``μ`` puts back each component's **source**
 vertex mean. ``P K P`` is symmetric, so the backward pass is the same solve applied to the
 cotangent. ``K`` is a ``jax.custom_vjp`` whose forward and backward are one float64 host call each
-through ``jax.pure_callback`` (``vmap_method="broadcast_all"``: a ``vmap`` over prompts is one
-multi-right-hand-side solve), or, for the on-device backends, plain differentiable JAX. ``P`` stays on
+(``_host_call.host_columns``: XLA's host callback, with ``jax.pure_callback``'s semantics and
+``vmap_method="broadcast_all"`` — a ``vmap`` over prompts is one multi-right-hand-side solve — without its
+per-call ``device_put`` of the arguments), or, for the on-device backends, plain differentiable JAX. ``P`` stays on
 the device: XLA fuses it (numpy's broadcast over (V, 3) rows took 0.3 ms per pass at 20k). Reverse
 mode only for the host backend: a ``custom_vjp`` has no forward-mode (``jvp``/``jacfwd``) rule.
 
@@ -45,6 +46,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .._types import Array, Float, Int
 from ._face_gradients import apply_gradient, apply_gradient_transpose
+from ._host_call import host_columns
 
 BACKENDS = ("auto", "cholespy", "dense", "cg")
 DENSE_MAX_VERTICES = 8000
@@ -221,27 +223,10 @@ def poisson_system(
 # --- the pinned solve K --------------------------------------------------------------------------
 
 
-def _host_solve_callback(solver: _HostCholesky, b: np.ndarray, *, dtype) -> np.ndarray:
-    """Solve for b of shape (..., V, k) (leading axes from vmap) in one multi-RHS host call."""
-    b = np.asarray(b)
-    lead, (n, k) = b.shape[:-2], b.shape[-2:]
-    flat = b.reshape(n, k) if not lead else np.moveaxis(b.reshape(-1, n, k), 0, 1).reshape(n, -1)
-    x = solver.solve(flat)
-    # cast to the dtype declared at trace time, whatever precision the buffer arrived in
-    if not lead:
-        return x.astype(dtype, copy=False)
-    return np.moveaxis(x.reshape(n, -1, k), 1, 0).reshape(*lead, n, k).astype(dtype)
-
-
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _host_pinned_solve(solver: _HostCholesky, b: Float[Array, "V k"]) -> Float[Array, "V k"]:
-    """K b on the host: the pinned solve (b's pinned rows must already be zero)."""
-    return jax.pure_callback(
-        partial(_host_solve_callback, solver, dtype=b.dtype),
-        jax.ShapeDtypeStruct(b.shape, b.dtype),
-        b,
-        vmap_method="broadcast_all",
-    )
+    """K b on the host: the pinned solve (b's pinned rows must already be zero); a vmap is one multi-RHS call."""
+    return host_columns(solver.solve, b)
 
 
 def _host_pinned_solve_fwd(solver, b):
