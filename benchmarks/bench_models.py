@@ -16,6 +16,8 @@ pool. Prints a markdown table and the two target ratios (ours/diffusers ≤ 1.0,
 
     .venv/bin/python benchmarks/bench_models.py                    # configs "prior32" and "prior64"
     .venv/bin/python benchmarks/bench_models.py --config prior32 --repeats 5
+    .venv/bin/python benchmarks/bench_models.py --config xl_narrow64 --repeats 3 --winograd-weights
+        # also our forwards with the Winograd weights transformed once (``UNet.with_winograd_weights``), same loop
 """
 
 from __future__ import annotations
@@ -95,7 +97,7 @@ def median_interleaved(fns: dict, *, repeats: int) -> dict:
     return {k: float(np.median(v)) for k, v in times.items()}
 
 
-def bench_unet(name: str, *, repeats: int) -> dict:
+def bench_unet(name: str, *, repeats: int, winograd_weights: bool = False) -> dict:
     """Time diffusers vs ours, and shared vs single, for config ``name``."""
     config, size, batch, text_len = CONFIGS[name]
     torch.manual_seed(0)
@@ -133,15 +135,20 @@ def bench_unet(name: str, *, repeats: int) -> dict:
     theirs = torch_forward().numpy().transpose(0, 2, 3, 1)
     parity = float(np.abs(ours - theirs).max() / np.abs(theirs).max())
 
-    times = median_interleaved(
-        {
-            "diffusers": torch_forward,
-            "ours": lambda: jax.block_until_ready(single(unet, *args)),
-            "ours_shared": lambda: jax.block_until_ready(shared(unet, *args, ref)),
-            "ours_shared_both": lambda: jax.block_until_ready(shared_both(unet, *args, ref)),
-        },
-        repeats=repeats,
-    )
+    fns = {
+        "diffusers": torch_forward,
+        "ours": lambda: jax.block_until_ready(single(unet, *args)),
+        "ours_shared": lambda: jax.block_until_ready(shared(unet, *args, ref)),
+        "ours_shared_both": lambda: jax.block_until_ready(shared_both(unet, *args, ref)),
+    }
+    extra = {}
+    if winograd_weights:
+        cached = unet.with_winograd_weights()
+        extra["n_cached"] = len(jax.tree.leaves(cached.winograd))
+        extra["parity_cached"] = float(np.abs(np.asarray(single(cached, *args)) - theirs).max() / np.abs(theirs).max())
+        fns["ours_cached"] = lambda: jax.block_until_ready(single(cached, *args))
+        fns["ours_shared_cached"] = lambda: jax.block_until_ready(shared(cached, *args, ref))
+    times = median_interleaved(fns, repeats=repeats)
     return {
         "name": name,
         "params_m": n_params / 1e6,
@@ -150,6 +157,7 @@ def bench_unet(name: str, *, repeats: int) -> dict:
         "parity": parity,
         "compile_single": compile_single,
         "compile_shared": compile_shared,
+        **extra,
         **times,
     }
 
@@ -158,6 +166,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--config", choices=sorted(CONFIGS), action="append", help="repeatable; default prior32, prior64")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--winograd-weights", action="store_true",
+                        help="also time our forwards with the Winograd weights transformed once (with_winograd_weights)")
     args = parser.parse_args()
     threads = len(os.sched_getaffinity(0))  # the cores this process may use (taskset), not the machine's
     torch.set_num_threads(threads)
@@ -171,7 +181,7 @@ def main() -> None:
     print("|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|", flush=True)
     rows = []
     for name in args.config or ["prior32", "prior64"]:  # each row as soon as it is measured
-        r = bench_unet(name, repeats=args.repeats)
+        r = bench_unet(name, repeats=args.repeats, winograd_weights=args.winograd_weights)
         rows.append(r)
         print(
             f"| {r['name']} | {r['params_m']:.1f} M | {r['batch']}×{r['size']}² | {1e3 * r['diffusers']:.0f} ms "
@@ -179,6 +189,15 @@ def main() -> None:
             f"| {r['ours_shared'] / r['ours']:.2f} | {r['ours_shared_both'] / r['ours']:.2f} | {r['parity']:.1e} | {r['compile_single']:.1f} s / "
             f"{r['compile_shared']:.1f} s |", flush=True
         )
+    if args.winograd_weights:
+        print("\n| config | cached layers | ours (jit) | ours, weights transformed once | ratio | ours/diffusers → "
+              "| shared/single → | parity (cached) |")
+        print("|---|---:|---:|---:|---:|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['name']} | {r['n_cached']} | {1e3 * r['ours']:.0f} ms | {1e3 * r['ours_cached']:.0f} ms "
+                  f"| {r['ours_cached'] / r['ours']:.3f} | {r['ours'] / r['diffusers']:.2f} → "
+                  f"{r['ours_cached'] / r['diffusers']:.2f} | {r['ours_shared'] / r['ours']:.2f} → "
+                  f"{r['ours_shared_cached'] / r['ours_cached']:.2f} | {r['parity_cached']:.1e} |")
     try:
         print(f"\n# load average after: {os.getloadavg()[0]:.1f}")
     except OSError:

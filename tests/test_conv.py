@@ -9,7 +9,15 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from posealign_jax.models._conv import Conv2d, WinogradPlan, conv2d, winograd_conv3x3, winograd_plan
+from posealign_jax.models._conv import (
+    WINOGRAD_COLLECTION,
+    Conv2d,
+    WinogradPlan,
+    conv2d,
+    winograd_conv3x3,
+    winograd_plan,
+    winograd_weights,
+)
 
 
 def _rel(a, b) -> float:
@@ -96,3 +104,45 @@ def test_conv2d_module_is_nn_conv():
     got = jax.jit(jax.vmap(conv2d, in_axes=(0, None)))(xs, kern)
     for i in range(2):
         assert _rel(got[i], conv2d(xs[i], kern)) < 1e-6
+
+
+def test_given_winograd_weights_same_results_and_gradients(x64):
+    """Weights transformed beforehand: the same convolution, and check_grads (orders 1 and 2) passes with gradients
+    reaching the kernel as if the transform ran inside; the cache itself gets a zero cotangent."""
+    rng = np.random.default_rng(4)
+    x = jnp.asarray(rng.normal(size=(1, 4, 6, 2)))
+    k = jnp.asarray(rng.normal(size=(3, 3, 2, 3)))
+    plan = WinogradPlan(bands=2, band_rows=1)
+    u = winograd_weights(k)
+    np.testing.assert_allclose(winograd_conv3x3(x, k, plan, u), winograd_conv3x3(x, k, plan), rtol=1e-12, atol=1e-12)
+    check_grads(lambda x, k: winograd_conv3x3(x, k, plan, winograd_weights(jax.lax.stop_gradient(k))), (x, k),
+                order=2, modes=["rev"])
+    loss = lambda *a: jnp.sum(jnp.sin(winograd_conv3x3(*a)))  # noqa: E731
+    gx, gk, gu = jax.grad(loss, (0, 1, 3))(x, k, plan, u)
+    want_x, want_k = jax.grad(loss, (0, 1))(x, k, plan)
+    np.testing.assert_allclose(gx, want_x, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(gk, want_k, rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(gu, np.zeros_like(u))
+
+
+def test_conv2d_module_uses_the_winograd_collection():
+    """``Conv2d`` with its ``u`` in the "winograd" collection: the transform is not in the compiled forward, the
+    output equals the plain module's to round-off, parameter gradients match, and a mis-shaped cache is an error."""
+    key = jax.random.PRNGKey(5)
+    x = jax.random.normal(key, (4, 16, 16, 128))
+    conv = Conv2d(128, 3)
+    params = conv.init(key, x)
+    u = winograd_weights(params["params"]["kernel"])
+    given = {**params, WINOGRAD_COLLECTION: {"u": u}}
+    plain_out = jax.jit(conv.apply)(params, x)
+    np.testing.assert_allclose(jax.jit(conv.apply)(given, x), plain_out, rtol=1e-6, atol=1e-6 * float(jnp.abs(plain_out).max()))
+    # the plain forward contracts the 16×9 transform with the kernel; the given one has no such dot
+    assert "16x9xf32" in jax.jit(conv.apply).lower(params, x).as_text()
+    assert "16x9xf32" not in jax.jit(conv.apply).lower(given, x).as_text()
+    loss = lambda p, extra: jnp.sum(jnp.tanh(conv.apply({**p, **extra}, x)))  # noqa: E731
+    g_plain = jax.jit(jax.grad(loss))(params, {})
+    g_given = jax.jit(jax.grad(loss))(params, {WINOGRAD_COLLECTION: {"u": u}})
+    for a, b in zip(jax.tree.leaves(g_given), jax.tree.leaves(g_plain)):
+        assert _rel(a, b) < 1e-5
+    with pytest.raises(ValueError, match="do not fit the kernel"):
+        conv.apply({**params, WINOGRAD_COLLECTION: {"u": u[:, :64]}}, x)

@@ -217,6 +217,26 @@ def test_parity_where_convolutions_run_winograd(built):
     assert rel_err(jit_forward(case.unet, x, t, text), torch_forward(case.model, x, t, text)) <= PARITY_RTOL
 
 
+def test_pretransformed_winograd_weights_keep_parity_and_gradients(built):
+    """``with_winograd_weights``: a cache for exactly the 3×3 kernels the Winograd path can take, and the same forward
+    (to diffusers' parity, and to round-off of the plain one)."""
+    case = built("wide_winograd")
+    x, t, text = inputs(WIDE_WINOGRAD, seed=9, batch=4, size=16)
+    fast = case.unet.with_winograd_weights()
+    cached = {"/".join(str(getattr(k, "key", k)) for k in path[:-1])
+              for path, _ in jax.tree_util.tree_flatten_with_path(fast.winograd)[0]}
+    kernels = {"/".join(str(getattr(k, "key", k)) for k in path[:-1]): leaf.shape
+               for path, leaf in jax.tree_util.tree_flatten_with_path(case.unet.params)[0]
+               if getattr(path[-1], "key", None) == "kernel"}
+    want = {name for name, shape in kernels.items() if len(shape) == 4 and shape[:2] == (3, 3) and min(shape[2:]) >= 128}
+    assert cached == want and len(want) > 0
+    plain = jit_forward(case.unet, x, t, text)
+    out = jit_forward(fast, x, t, text)
+    assert rel_err(out, torch_forward(case.model, x, t, text)) <= PARITY_RTOL
+    assert rel_err(out, plain) <= 1e-5
+    # (gradients through the cache: tests/test_conv.py, at the layer, orders 1 and 2)
+
+
 def test_loaded_unet_is_a_pytree_of_parameters_only(built):
     case = built("if_xl_tiny")
     unet = case.unet

@@ -29,7 +29,7 @@ import numpy as np
 
 from posealign_jax._types import Array, Float
 
-__all__ = ["Conv2d", "conv2d", "winograd_conv3x3", "winograd_plan"]
+__all__ = ["WINOGRAD_COLLECTION", "Conv2d", "conv2d", "prepares_winograd", "winograd_conv3x3", "winograd_plan", "winograd_weights"]
 
 _G = np.array([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]], np.float32)
 _GG = np.kron(_G, _G)  # (16, 9): U[4a + b] = Σ_kl G[a, k] G[b, l] g[3k + l]
@@ -115,12 +115,52 @@ def _output_tiles(m: Float[Array, "16 B R Q O"]) -> Float[Array, "B R2 Q2 O"]:
     return y.reshape(b, 2 * rows, 2 * q, o)
 
 
-def winograd_conv3x3(x: Float[Array, "B H W C"], kernel: Float[Array, "3 3 C O"], plan: WinogradPlan) -> Float[Array, "B H W O"]:
-    """Stride-1, zero-padded 3×3 cross-correlation by Winograd F(2×2, 3×3), in ``plan``'s row bands (no bias)."""
+def winograd_weights(kernel: Float[Array, "3 3 C O"]) -> Float[Array, "16 C O"]:
+    """The transformed weights ``G g Gᵀ`` of every (input, output) channel pair, as 16 (C, O) matrices."""
+    c, o = kernel.shape[2:]
+    hi = jax.lax.Precision.HIGHEST
+    return jnp.dot(jnp.asarray(_GG, kernel.dtype), kernel.reshape(9, c * o), precision=hi).reshape(16, c, o)
+
+
+def prepares_winograd(kernel_shape: tuple[int, ...], dtype) -> bool:
+    """Whether a kernel of this shape and dtype can take the Winograd path at some input size (see ``winograd_plan``)."""
+    return (len(kernel_shape) == 4 and tuple(kernel_shape[:2]) == (3, 3) and jnp.dtype(dtype) == jnp.float32
+            and min(kernel_shape[2:]) >= _MIN_CHANNELS)
+
+
+@jax.custom_jvp
+def _given_weights(kernel: Float[Array, "3 3 C O"], u: Float[Array, "16 C O"]) -> Float[Array, "16 C O"]:
+    """``u``, taken to be ``winograd_weights(kernel)``: the transform is skipped, its derivative is not.
+
+    A ``custom_jvp`` (not ``custom_vjp``), so that derivatives of every order see ``u`` as the kernel's (linear)
+    transform: the tangent is ``winograd_weights(dk)``, whose transpose gives the kernel its cotangent; ``u`` itself,
+    a cache, gets none.
+    """
+    return u
+
+
+@_given_weights.defjvp
+def _given_weights_jvp(primals, tangents):
+    kernel, u = primals
+    dk, _ = tangents
+    return _given_weights(kernel, u), winograd_weights(dk)
+
+
+def winograd_conv3x3(
+    x: Float[Array, "B H W C"],
+    kernel: Float[Array, "3 3 C O"],
+    plan: WinogradPlan,
+    weights: Float[Array, "16 C O"] | None = None,
+) -> Float[Array, "B H W O"]:
+    """Stride-1, zero-padded 3×3 cross-correlation by Winograd F(2×2, 3×3), in ``plan``'s row bands (no bias).
+
+    ``weights``: ``winograd_weights(kernel)`` computed beforehand (a frozen network's), so that the call skips it;
+    gradients still reach ``kernel`` as if it had been computed here.
+    """
     b, h, w, c = x.shape
     o = kernel.shape[-1]
     hi = jax.lax.Precision.HIGHEST
-    u = jnp.dot(jnp.asarray(_GG, kernel.dtype), kernel.reshape(9, c * o), precision=hi).reshape(16, c, o)
+    u = winograd_weights(kernel) if weights is None else _given_weights(kernel, weights.astype(kernel.dtype))
     xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
     cols = w // 2
 
@@ -141,8 +181,13 @@ def winograd_conv3x3(x: Float[Array, "B H W C"], kernel: Float[Array, "3 3 C O"]
     return jnp.moveaxis(ys, 0, 1).reshape(b, h, w, o)
 
 
-def conv2d(x: Float[Array, "B H W C"], kernel: Float[Array, "k k C O"]) -> Float[Array, "B H W O"]:
-    """Stride-1, same-padded (odd ``k``) convolution, no bias: Winograd on CPU where it pays, else XLA's."""
+def conv2d(
+    x: Float[Array, "B H W C"], kernel: Float[Array, "k k C O"], winograd: Float[Array, "16 C O"] | None = None
+) -> Float[Array, "B H W O"]:
+    """Stride-1, same-padded (odd ``k``) convolution, no bias: Winograd on CPU where it pays, else XLA's.
+
+    ``winograd``: the kernel's ``winograd_weights``, computed beforehand (used only where the Winograd path runs).
+    """
     kh, kw = kernel.shape[:2]
     assert kh == kw and kh % 2 == 1, f"conv2d takes odd square kernels, got {kernel.shape[:2]}"
     p = (kh - 1) // 2
@@ -154,12 +199,21 @@ def conv2d(x: Float[Array, "B H W C"], kernel: Float[Array, "k k C O"]) -> Float
     plan = winograd_plan(x.shape, kernel.shape[-1], (kh, kw), jnp.result_type(x, kernel))
     if plan is None:
         return xla(x, kernel)
-    return jax.lax.platform_dependent(x, kernel, cpu=lambda x, k: winograd_conv3x3(x, k, plan), default=xla)
+    if winograd is None:
+        return jax.lax.platform_dependent(x, kernel, cpu=lambda x, k: winograd_conv3x3(x, k, plan), default=xla)
+    return jax.lax.platform_dependent(
+        x, kernel, winograd, cpu=lambda x, k, u: winograd_conv3x3(x, k, plan, u), default=lambda x, k, u: xla(x, k)
+    )
+
+
+#: The variable collection that holds pre-transformed Winograd weights (``UNet.with_winograd_weights``).
+WINOGRAD_COLLECTION = "winograd"
 
 
 class Conv2d(nn.Module):
     """``nn.Conv(features, (k, k), padding=same)`` — the same parameters (``kernel`` k×k×C×O, ``bias``), initialisation
-    and results — computed by :func:`conv2d`."""
+    and results — computed by :func:`conv2d`. If the ``"winograd"`` collection holds this layer's ``u``
+    (``winograd_weights(kernel)``), the Winograd path uses it instead of transforming the kernel on every call."""
 
     features: int
     kernel_size: int
@@ -170,5 +224,9 @@ class Conv2d(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         dtype = jnp.result_type(x, kernel)
-        y = conv2d(x.astype(dtype), kernel.astype(dtype))
+        u = self.get_variable(WINOGRAD_COLLECTION, "u") if self.has_variable(WINOGRAD_COLLECTION, "u") else None
+        if u is not None and u.shape != (16, *kernel.shape[2:]):
+            raise ValueError(f"{self.name}: pre-transformed Winograd weights of shape {u.shape} do not fit the kernel "
+                             f"{kernel.shape}; compute them again from these parameters")
+        y = conv2d(x.astype(dtype), kernel.astype(dtype), None if u is None else u.astype(dtype))
         return y + bias.astype(dtype)

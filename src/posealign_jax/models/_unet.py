@@ -29,6 +29,7 @@ import numpy as np
 from posealign_jax._types import Array, Float
 
 from ._attention import Reference, Sharing
+from ._conv import WINOGRAD_COLLECTION, prepares_winograd, winograd_weights
 from ._checkpoint import CheckpointError, check_state_dict, read_config, read_state_dict, validate_dtype, write_safetensors
 from ._unet_blocks import UNetModule, attention_layers
 from ._unet_config import UNetConfig
@@ -52,7 +53,8 @@ _INDEXED = re.compile(r"^(down_blocks|up_blocks|resnets|attentions|downsamplers|
 class UNet:
     """IF's U-Net: ``unet(x, t, text_states, *, reference=None, sharing=Sharing())`` → ``(B, H, W, out_channels)``.
 
-    A pytree whose only leaves are ``params``; ``config`` is static, so a ``UNet`` can be passed into ``jit``.
+    A pytree whose leaves are ``params`` (and the optional ``winograd`` cache); ``config`` is static, so a ``UNet``
+    can be passed into ``jit``.
     ``x`` is NHWC in the model's pixel range ([-1, 1] for IF), ``t`` the timesteps ``(B,)`` (or a scalar),
     ``text_states`` the encoder states ``(B, L, text_dim)`` (T5 states for IF). With ``reference`` (a ``Reference``
     of the same batch size and text length) the target and reference run as one batch and every attention layer
@@ -64,6 +66,34 @@ class UNet:
 
     config: UNetConfig
     params: Any
+    #: Pre-transformed Winograd weights of the wide 3×3 convolutions (``with_winograd_weights``), or None.
+    winograd: Any = None
+
+    def with_winograd_weights(self) -> "UNet":
+        """This U-Net with every wide 3×3 kernel's Winograd weights computed once, for a frozen network on CPU.
+
+        Where a forward runs a convolution by Winograd (``models._conv``, on CPU), it then skips that layer's weight
+        transform, ``16·C·O`` floats recomputed per call. That saves 2–28 % of such a layer's time
+        (``benchmarks/RESULTS.md``) and holds 16/9 of those layers' weights a second time. The results are those of
+        the plain U-Net up to float32 rounding, and gradients still reach ``params`` (not the cache). The cache
+        belongs to these parameters: after changing ``params``, call this again (a mismatched shape is an error, a
+        stale value is not detected).
+        """
+        def walk(tree):
+            out = {}
+            for name, sub in tree.items():
+                if not isinstance(sub, Mapping):
+                    continue
+                kernel = sub.get("kernel")
+                if kernel is not None and not isinstance(kernel, Mapping) and prepares_winograd(kernel.shape, kernel.dtype):
+                    out[name] = {"u": winograd_weights(kernel)}
+                else:
+                    inner = walk(sub)
+                    if inner:
+                        out[name] = inner
+            return out
+
+        return dataclasses.replace(self, winograd=jax.jit(walk)(self.params))
 
     @property
     def dtype(self) -> np.dtype:
@@ -89,6 +119,8 @@ class UNet:
         x, t, text_states = self._check_inputs(x, t, text_states, "")
         module = UNetModule(self.config)
         variables = {"params": self.params}
+        if self.winograd is not None:
+            variables[WINOGRAD_COLLECTION] = self.winograd
         if reference is None:
             if return_reference:
                 raise ValueError("return_reference=True needs a reference")
@@ -149,7 +181,7 @@ class UNet:
                 raise ValueError(f"Sharing.levels: {bad} out of range 0..{self.config.num_levels - 1}")
 
 
-jax.tree_util.register_dataclass(UNet, data_fields=["params"], meta_fields=["config"])
+jax.tree_util.register_dataclass(UNet, data_fields=["params", "winograd"], meta_fields=["config"])
 
 
 def _as_config(config: UNetConfig | Mapping[str, Any]) -> UNetConfig:
