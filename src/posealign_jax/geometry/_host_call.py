@@ -8,8 +8,8 @@ those a ``vmap`` adds — are folded into the columns, so a ``vmap`` over prompt
 
 Why not ``jax.pure_callback`` with ``vmap_method="broadcast_all"`` (the same semantics, and the fallback here):
 ``pure_callback`` hands its callback ``jax.Array`` s, ``device_put`` from the host buffers XLA passes it, on every
-call. On this project's CPU that costs ~0.2 ms per call against ~0.03 ms for XLA's host callback alone
-(``benchmarks/probe_host_call.py``), and a Poisson solve at 5k vertices takes ~0.5 ms. So this module lowers its
+call. On this project's CPU that costs ~0.2 ms per call against ~0.02 ms for XLA's host callback alone
+(``benchmarks/probe_host_call.py``), and a Poisson solve at 5k vertices takes 0.5–0.8 ms. So this module lowers its
 own primitive to XLA's Python host callback (``jax._src.callback.emit_python_callback``, the function
 ``pure_callback``'s own lowering calls), whose callback receives numpy arrays directly. That function is internal to
 JAX; the package pins ``jax<0.11``, and where it is missing or its signature differs the module falls back to
