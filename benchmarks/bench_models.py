@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from diffusers import UNet2DConditionModel
 
+from _timing import median_interleaved
 from posealign_jax.models import Reference, Sharing, unet_from_state_dict
 
 
@@ -82,19 +83,6 @@ def _shipped_config() -> dict:
 
 # the embedded default's own U-Net as Stage II calls it: 8 views × (conditional, unconditional), 32 text tokens
 CONFIGS["shipped32"] = (_shipped_config(), 32, 16, 32)
-
-
-def median_interleaved(fns: dict, *, repeats: int) -> dict:
-    """Median seconds per call of each function, calls interleaved round-robin (after one warm-up each)."""
-    for fn in fns.values():
-        fn()
-    times = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            times[k].append(time.perf_counter() - t0)
-    return {k: float(np.median(v)) for k, v in times.items()}
 
 
 def bench_unet(name: str, *, repeats: int, winograd_weights: bool = False) -> dict:

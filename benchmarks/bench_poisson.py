@@ -29,6 +29,7 @@ import scipy.sparse.linalg as spla
 import trimesh
 
 import posealign_jax.geometry._poisson as poisson_module
+from _timing import median_interleaved
 from posealign_jax.geometry import load_mesh, mesh_from_arrays, poisson_system, solve_poisson, vertices_from_jacobians
 from posealign_jax.geometry._host_call import FAST_HOST_CALL, host_columns, host_columns_pure_callback
 
@@ -65,19 +66,6 @@ def sphere(n_vertices: int):
 
 def block(x):
     return jax.tree_util.tree_map(lambda a: a.block_until_ready(), x)
-
-
-def interleaved(fns: dict, rounds: int) -> dict:
-    """Median seconds per call of each function, called round-robin ``rounds`` times after one warm-up call each."""
-    for f in fns.values():
-        f()
-    times = {k: [] for k in fns}
-    for _ in range(rounds):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t0)
-    return {k: float(np.median(v)) for k, v in times.items()}
 
 
 def solve_functions(system, b, b3, J, J3, target):
@@ -143,7 +131,7 @@ def bench_mesh(name, mesh, backends, rows, pure_callback_too=False):
                 paths["pure_callback"] = slow
         # every path's functions timed in one interleaved loop, so the ratios compare like with like
         flat = {(path, k): f for path, fs in paths.items() for k, f in fs.items()}
-        ms = {key: 1e3 * t for key, t in interleaved(flat, rounds).items()}
+        ms = {key: 1e3 * t for key, t in median_interleaved(flat, repeats=rounds).items()}
         if backend == "cholespy":
             # factorise-every-call baseline on the same pinned matrix
             L = system.L

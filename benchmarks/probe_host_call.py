@@ -11,7 +11,6 @@ Prints, in one run, medians of interleaved calls:
 
 from __future__ import annotations
 
-import time
 from concurrent.futures import ThreadPoolExecutor
 
 import igl
@@ -21,22 +20,9 @@ import numpy as np
 import scipy.sparse as sp
 import trimesh
 
+from _timing import median_interleaved
 from posealign_jax.geometry._host_call import FAST_HOST_CALL, host_columns, host_columns_pure_callback
 from posealign_jax.geometry._poisson import _HostCholesky
-
-
-def interleaved(fns: dict, repeat: int) -> dict:
-    """Median milliseconds per call of each function, calls interleaved round-robin after warm-up."""
-    for f in fns.values():
-        for _ in range(20):
-            f()
-    times = {k: [] for k in fns}
-    for _ in range(repeat):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            f()
-            times[k].append(time.perf_counter() - t0)
-    return {k: 1e3 * float(np.median(v)) for k, v in times.items()}
 
 
 def identity(x: np.ndarray) -> np.ndarray:
@@ -52,7 +38,8 @@ def host_call_costs():
             "host_columns": jax.jit(lambda x: host_columns(identity, x)),
             "pure_callback": jax.jit(lambda x: host_columns_pure_callback(identity, x)),
         }
-        ms = interleaved({k: (lambda f=f: f(b).block_until_ready()) for k, f in fns.items()}, repeat=1000)
+        calls = {k: (lambda f=f: f(b).block_until_ready()) for k, f in fns.items()}
+        ms = {k: 1e3 * v for k, v in median_interleaved(calls, repeats=1000, warmup=20).items()}
         print(f"{str(shape):>10}: " + "  ".join(f"{k} {v:.3f} ms" for k, v in ms.items())
               + f"  | over the no-op: host_columns {ms['host_columns'] - ms['jit no-op']:.3f} ms,"
               f" pure_callback {ms['pure_callback'] - ms['jit no-op']:.3f} ms")
@@ -80,7 +67,8 @@ def threaded_solves():
                 f1, f2 = pool.submit(s1.solve, b[:, :split]), pool.submit(s2.solve, b[:, split:])
                 return np.concatenate([f1.result(), f2.result()], axis=1)
 
-            ms = interleaved({"one call": lambda b=b: s1.solve(b), "two threads": two_threads}, repeat=40)
+            calls = {"one call": lambda b=b: s1.solve(b), "two threads": two_threads}
+            ms = {k: 1e3 * v for k, v in median_interleaved(calls, repeats=40, warmup=20).items()}
             print(f"{L.shape[0]:>6} vertices, {k} columns: one call {ms['one call']:.2f} ms, split {split}+{k - split}"
                   f" over two threads {ms['two threads']:.2f} ms ({ms['two threads'] / ms['one call']:.2f}×)")
 
