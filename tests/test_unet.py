@@ -217,7 +217,7 @@ def test_parity_where_convolutions_run_winograd(built):
     assert rel_err(jit_forward(case.unet, x, t, text), torch_forward(case.model, x, t, text)) <= PARITY_RTOL
 
 
-def test_pretransformed_winograd_weights_keep_parity_and_gradients(built):
+def test_pretransformed_winograd_weights_keep_parity(built):
     """``with_winograd_weights``: a cache for exactly the 3×3 kernels the Winograd path can take, and the same forward
     (to diffusers' parity, and to round-off of the plain one)."""
     case = built("wide_winograd")

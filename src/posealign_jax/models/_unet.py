@@ -29,8 +29,8 @@ import numpy as np
 from posealign_jax._types import Array, Float
 
 from ._attention import Reference, Sharing
-from ._conv import WINOGRAD_COLLECTION, prepares_winograd, winograd_weights
 from ._checkpoint import CheckpointError, check_state_dict, read_config, read_state_dict, validate_dtype, write_safetensors
+from ._conv import WINOGRAD_COLLECTION, prepares_winograd, winograd_weights
 from ._unet_blocks import UNetModule, attention_layers
 from ._unet_config import UNetConfig
 
@@ -73,8 +73,8 @@ class UNet:
         """This U-Net with every wide 3×3 kernel's Winograd weights computed once, for a frozen network on CPU.
 
         Where a forward runs a convolution by Winograd (``models._conv``, on CPU), it then skips that layer's weight
-        transform, ``16·C·O`` floats recomputed per call. That saves 2–28 % of such a layer's time
-        (``benchmarks/RESULTS.md``) and holds 16/9 of those layers' weights a second time. The results are those of
+        transform, ``16·C·O`` floats recomputed per call: an IF-XL-like forward took 0.74–0.88× the plain one's time
+        (``benchmarks/RESULTS.md``, "3×3 convolutions"). It holds 16/9 of those layers' weights a second time. The results are those of
         the plain U-Net up to float32 rounding, and gradients still reach ``params`` (not the cache). The cache
         belongs to these parameters: after changing ``params``, call this again (a mismatched shape is an error, a
         stale value is not detected).
