@@ -131,7 +131,8 @@ def bench_mesh(name, mesh, backends, rows, pure_callback_too=False):
                 paths["pure_callback"] = slow
         # every path's functions timed in one interleaved loop, so the ratios compare like with like
         flat = {(path, k): f for path, fs in paths.items() for k, f in fs.items()}
-        ms = {key: 1e3 * t for key, t in median_interleaved(flat, repeats=rounds).items()}
+        # the on-device backends take 0.2-2 s per call on CPU (RESULTS): a few rounds, not the host solver's hundred
+        ms = {key: 1e3 * t for key, t in median_interleaved(flat, repeats=rounds if backend == "cholespy" else 5).items()}
         if backend == "cholespy":
             # factorise-every-call baseline on the same pinned matrix
             L = system.L
