@@ -1,4 +1,4 @@
-"""glibc allocator settings (``posealign_jax.malloc_env``): where they apply, the re-exec, the launcher, the effect."""
+"""glibc allocator settings (``posealign_jax.malloc_env``): where they apply, the launcher, their effect."""
 
 from __future__ import annotations
 
@@ -13,12 +13,10 @@ from posealign_jax import malloc_env
 GLIBC = malloc_env._glibc()
 needs_glibc = pytest.mark.skipif(not GLIBC, reason="the settings apply to glibc only")
 
-# a child that re-executes itself under the settings (as the CLIs do), then reports what it runs under and how many
-# page faults a second 100 MB allocation costs it (the first one's memory, freed, is reused or not)
+# a child that reports what it runs under and how many page faults a second 100 MB allocation costs it (the first
+# one's memory, freed, is reused or mapped afresh)
 CHILD = """
 import os, resource, sys
-from posealign_jax.malloc_env import reexec
-reexec()
 import numpy as np
 def faults():
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -44,30 +42,16 @@ def test_environment_adds_the_settings_only_where_they_apply():
         assert malloc_env.environment({**base, key: "8"}, glibc=True) is None
 
 
-def test_reexec_runs_the_same_command_line_with_the_settings(monkeypatch):
-    calls = []
-    monkeypatch.setattr(os, "environ", _clean_env())
-    monkeypatch.setattr(sys, "orig_argv", ["python", "-m", "posealign_jax.run", "--out", "x"])
-    monkeypatch.setattr(malloc_env, "_glibc", lambda: True)
-    malloc_env.reexec(execve=lambda exe, argv, env: calls.append((exe, argv, env)))
-    ((exe, argv, env),) = calls
-    assert exe == sys.executable and argv == [sys.executable, "-m", "posealign_jax.run", "--out", "x"]
-    assert all(env[k] == v for k, v in malloc_env.KEEP_FREED.items())
-    calls.clear()
-    monkeypatch.setattr(os, "environ", _clean_env(MALLOC_ARENA_MAX="4"))  # started with a setting: no re-exec
-    malloc_env.reexec(execve=lambda *a: calls.append(a))
-    assert calls == []
-
-
 @needs_glibc
-def test_a_reexecuted_process_reuses_freed_memory():
+def test_a_process_started_by_the_launcher_reuses_freed_memory():
     def run(env):
-        out = subprocess.run([sys.executable, "-c", CHILD, "a b"], env=env, capture_output=True, text=True, check=True)
+        cmd = [sys.executable, "-m", "posealign_jax.malloc_env", sys.executable, "-c", CHILD, "a b"]
+        out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
         arena, faults, args = out.stdout.split(maxsplit=2)
         return arena, int(faults), args.strip()
 
     arena, tuned, args = run(_clean_env())
-    assert (arena, args) == ("1", "a b")  # re-executed, with its arguments
+    assert (arena, args) == ("1", "a b")  # under the settings, with its arguments
     arena_default, default, _ = run(_clean_env(**{malloc_env.OPT_OUT: "1"}))
     assert arena_default == "-"
     # 100 MB is 24,414 pages: reused, it costs (almost) none; mapped afresh, each first touch faults

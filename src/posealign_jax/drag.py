@@ -13,11 +13,6 @@ on stderr and exit status 2.
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # first, before any import allocates: glibc reads its settings at start-up
-    from posealign_jax.malloc_env import reexec
-
-    reexec()
-
 import argparse
 import json
 import math

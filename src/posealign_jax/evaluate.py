@@ -27,11 +27,6 @@ writes into each prompt's ``metrics.json``. Every user error is one line on stde
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # first, before any import allocates: glibc reads its settings at start-up
-    from posealign_jax.malloc_env import reexec
-
-    reexec()
-
 import argparse
 import json
 import math

@@ -11,16 +11,17 @@ kernel zeroes a page, for every 4 KiB it touches again. On this project's sandbo
     MALLOC_MMAP_MAX_=0                 no block gets its own mapping
     MALLOC_TRIM_THRESHOLD_=2**40       freed memory is not given back to the system while the process runs
 
-glibc reads them once, when the process starts, so they are set for a new process: ``python -m
-posealign_jax.run`` (and the ``evaluate`` and ``drag`` tools) re-execute themselves with them before doing any
-work (:func:`reexec`), and ::
+glibc reads them once, when a process starts, so they are set for a new process, by this launcher (opt-in)::
 
     python -m posealign_jax.malloc_env COMMAND [ARG ...]
+    python -m posealign_jax.malloc_env python -m posealign_jax.run --model IF-I-XL-v1.0/ ...
 
-runs any command under them (``benchmarks/bench_malloc.py`` runs a benchmark under both, alternately). The cost: the
-process keeps its peak heap until it exits. Measured effects: ``benchmarks/RESULTS.md``, "The allocator". Nothing
-changes where they do not apply (not Linux with glibc), where the user has set any of the three variables (their
-choice is kept), or with ``POSEALIGN_SYSTEM_MALLOC=1`` in the environment (the opt-out).
+What they change is measured in ``benchmarks/RESULTS.md``, "The allocator" (``benchmarks/bench_malloc.py`` runs a
+benchmark under both, alternately): an IF-XL-like U-Net forward 0.68× (diffusers' 0.78×), but no gain on the
+embedded default job (its small models and renders, within the noise or slower), which is why nothing applies them
+by default. The cost: the process keeps its peak heap until it exits. Nothing changes where they do not apply (not
+Linux with glibc), where the user has set any of the three variables (their choice is kept), or with
+``POSEALIGN_SYSTEM_MALLOC=1`` in the environment.
 """
 
 from __future__ import annotations
@@ -28,9 +29,9 @@ from __future__ import annotations
 import os
 import platform
 import sys
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
-__all__ = ["KEEP_FREED", "OPT_OUT", "environment", "main", "reexec"]
+__all__ = ["KEEP_FREED", "OPT_OUT", "environment", "main"]
 
 #: The settings, as environment variables glibc reads at start-up.
 KEEP_FREED: dict[str, str] = {
@@ -49,8 +50,7 @@ def _glibc() -> bool:
 def environment(env: Mapping[str, str] | None = None, *, glibc: bool | None = None) -> dict[str, str] | None:
     """``env`` (default ``os.environ``) with :data:`KEEP_FREED` added, or None when they should not be applied.
 
-    None: not glibc, the opt-out is set, or ``env`` already sets one of the variables (then it is the user's
-    choice, or this process was started with them).
+    None: not glibc, the opt-out is set, or ``env`` already sets one of the variables (the user's choice).
     """
     env = dict(os.environ if env is None else env)
     if not (_glibc() if glibc is None else glibc):
@@ -60,23 +60,6 @@ def environment(env: Mapping[str, str] | None = None, *, glibc: bool | None = No
     if any(k in env for k in KEEP_FREED):
         return None
     return {**env, **KEEP_FREED}
-
-
-def reexec(*, execve: Callable[[str, Sequence[str], Mapping[str, str]], object] = os.execve) -> None:
-    """Replace this process by the same command line under :data:`KEEP_FREED`; return when they do not apply.
-
-    Call it first thing in a ``__main__`` block, before any work: the command is run again from the start
-    (``sys.orig_argv``), with the same interpreter, arguments, working directory and open files.
-    """
-    env = environment()
-    if env is None:
-        return
-    argv = list(getattr(sys, "orig_argv", []))
-    if not argv or not sys.executable:
-        return
-    sys.stdout.flush()
-    sys.stderr.flush()
-    execve(sys.executable, [sys.executable, *argv[1:]], env)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

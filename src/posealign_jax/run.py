@@ -33,11 +33,6 @@ input (one line on stderr) or when a prompt stopped on a non-finite value (its l
 
 from __future__ import annotations
 
-if __name__ == "__main__":  # first, before any import allocates: glibc reads its settings at start-up
-    from posealign_jax.malloc_env import reexec
-
-    reexec()
-
 import argparse
 import dataclasses
 import hashlib

@@ -74,10 +74,11 @@ class UNet:
 
         Where a forward runs a convolution by Winograd (``models._conv``, on CPU), it then skips that layer's weight
         transform, ``16·C·O`` floats recomputed per call: an IF-XL-like forward took 0.74–0.88× the plain one's time
-        (``benchmarks/RESULTS.md``, "3×3 convolutions"). It holds 16/9 of those layers' weights a second time. The results are those of
-        the plain U-Net up to float32 rounding, and gradients still reach ``params`` (not the cache). The cache
-        belongs to these parameters: after changing ``params``, call this again (a mismatched shape is an error, a
-        stale value is not detected).
+        under glibc's default allocator, mostly from fewer freshly mapped pages, and was no faster (one run) under
+        ``posealign_jax.malloc_env``'s settings (``benchmarks/RESULTS.md``, "The allocator"). It holds 16/9 of those
+        layers' weights a second time. The results are those of the plain U-Net up to float32 rounding, and gradients
+        still reach ``params`` (not the cache). The cache belongs to these parameters: after changing ``params``, call
+        this again (a mismatched shape is an error, a stale value is not detected).
         """
         def walk(tree):
             out = {}
