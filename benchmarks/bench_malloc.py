@@ -77,7 +77,7 @@ def main() -> int:
               file=sys.stderr)
         return 2
     system = {k: v for k, v in os.environ.items() if k not in malloc_env.KEEP_FREED}
-    system[malloc_env.OPT_OUT] = "1"  # the command's own re-exec (if it is one of the CLIs) must not apply them
+    system[malloc_env.OPT_OUT] = "1"  # a command that itself goes through the launcher keeps these settings too
     print(f"# {' '.join(command)}; {args.rounds} round(s) per setting, alternating", flush=True)
     results: dict[str, list[dict]] = {"system": [], "kept": []}
     for r in range(args.rounds):

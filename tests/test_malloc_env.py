@@ -54,7 +54,7 @@ def test_a_process_started_by_the_launcher_reuses_freed_memory():
     assert (arena, args) == ("1", "a b")  # under the settings, with its arguments
     arena_default, default, _ = run(_clean_env(**{malloc_env.OPT_OUT: "1"}))
     assert arena_default == "-"
-    # 100 MB is 24,414 pages: reused, it costs (almost) none; mapped afresh, each first touch faults
+    # 100 MB is 24,414 pages: reused, it costs (almost) no fault; mapped afresh, it faults again (~900 here)
     assert tuned <= 16 < default, (tuned, default)
 
 
