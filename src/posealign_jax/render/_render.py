@@ -14,7 +14,16 @@ from jax import lax
 
 from .._types import Array, Float, Int
 from ._camera import Camera, PointLight, camera_light
-from ._raster import RasterSettings, ShadeSettings, all_faces_view, select_candidates, shade_view, vertex_normals
+from ._raster import (
+    RasterSettings,
+    ShadeSettings,
+    all_faces_view,
+    bin_pairs,
+    select_candidates,
+    shade_pairs,
+    shade_view,
+    vertex_normals,
+)
 
 
 @partial(
@@ -33,8 +42,9 @@ class Images:
       normals: (N, H, W, 3) weighted world-space normals, flipped towards the camera (not renormalised).
       face_ids: (N, H, W) int32 face with the largest aggregation weight, −1 where none (debugging).
       overflow: (N,) bool, True where the pair buffer overflowed (faces were not considered).
-      max_pixel_faces: (N,) int32, the most faces within the blur radius of one pixel; where it is
-        ≤ ``faces_per_pixel`` the view equals the all-faces renderer.
+      max_pixel_faces: (N,) int32, the most faces within the blur radius of one pixel. The "exact"
+        selection aggregates all of them (the view equals the all-faces renderer); "top_k" does where this
+        is ≤ ``faces_per_pixel``.
       n_pairs: (N,) int32, the (face, pixel) pairs of the view (what ``pair_capacity`` must hold).
     """
 
@@ -123,12 +133,17 @@ def _prepare(V, F, cameras, lights, background, resolution):
 def _core(V, F, cameras, lights, bg, *, resolution, raster: RasterSettings, shade: ShadeSettings) -> Images:
     """All views, one at a time (``lax.map``); per-view data is built inside the map body."""
     Vn = vertex_normals(V, F)
-    shade_fn = jax.checkpoint(partial(shade_view, resolution=resolution, raster=raster, shade=shade))
+    exact = raster.selection == "exact"
+    shade_fn = jax.checkpoint(partial(shade_pairs if exact else shade_view, resolution=resolution, raster=raster, shade=shade))
 
     def view(args):
         cam, light, bgv = args
-        cand, overflow, max_c, n_pairs = select_candidates(V, F, cam, resolution=resolution, settings=raster)
-        rgb, alpha, depth, normals, face_ids = shade_fn(V, Vn, F, cam, light, cand, bgv)
+        if exact:
+            face, pix, overflow, n_pairs = bin_pairs(V, F, cam, resolution=resolution, settings=raster)
+            rgb, alpha, depth, normals, face_ids, max_c = shade_fn(V, Vn, F, cam, light, face, pix, bgv)
+        else:
+            cand, overflow, max_c, n_pairs = select_candidates(V, F, cam, resolution=resolution, settings=raster)
+            rgb, alpha, depth, normals, face_ids = shade_fn(V, Vn, F, cam, light, cand, bgv)
         return rgb, alpha, depth, normals, face_ids, overflow, max_c, n_pairs
 
     return Images(*lax.map(view, (cameras, lights, bg)))
@@ -221,7 +236,7 @@ def _occupancy(V, F, cameras, *, resolution, settings):
     """The (face, pixel) pairs each view needs (the count does not depend on the capacity)."""
 
     def view(cam):
-        return select_candidates(V, F, cam, resolution=resolution, settings=settings)[3]
+        return bin_pairs(V, F, cam, resolution=resolution, settings=settings)[3]
 
     return lax.map(view, cameras)
 
