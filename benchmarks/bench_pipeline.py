@@ -21,8 +21,10 @@ recommended Stage II guidance scale.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -79,7 +81,13 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--default-job", action="store_true",
                     help="the default job: default creature, shipped tiny priors, real prompts (ignores --subdivisions)")
+    ap.add_argument("--stages", default="1,2", help="which stages to time: 1, 2 or 1,2")
+    ap.add_argument("--prompts", default="1,3", help="prompt counts to time: 1, 3 or 1,3")
+    ap.add_argument("--json", type=Path, default=None, help="also write the rows to this JSON file (benchmarks/ab.py)")
     args = ap.parse_args()
+    stages = {int(x) for x in args.stages.split(",")}
+    prompt_counts = [int(x) for x in args.prompts.split(",")]
+    rows = []
 
     R = args.resolution
     stage2_extra = {}
@@ -117,12 +125,14 @@ def main():
     print(f"# mesh {mesh.n_vertices} V / {mesh.n_faces} F; {args.views} views at {R}²; U-Net {n_params / 1e6:.2f} M params")
     print("| stage | prompts | step ms | compile s | render ms | model ms | solve ms | optimiser ms | step ×(3 vs 1) |")
     print("|---|---|---|---|---|---|---|---|---|")
-    for name, config in (
-        ("I (δ + CLIP)", pl.Stage1Config(steps=1_000_000, views=args.views)),
-        ("II (J + pose-aligned SDS)", pl.Stage2Config(steps=1_000_000, views=args.views, **stage2_extra)),
+    for number, name, config in (
+        (1, "I (δ + CLIP)", pl.Stage1Config(steps=1_000_000, views=args.views)),
+        (2, "II (J + pose-aligned SDS)", pl.Stage2Config(steps=1_000_000, views=args.views, **stage2_extra)),
     ):
+        if number not in stages:
+            continue
         base_step = None
-        for P in (1, 3):
+        for P in prompt_counts:
             if args.default_job:
                 emb = pl.embed_prompts(priors, DEFAULT_PROMPTS[:P], config=pl.RunConfig())  # both stages' embeddings
             else:
@@ -180,6 +190,10 @@ def main():
             base_step = base_step or t_step
             print(f"| {name} | {P} | {1e3 * t_step:.0f} | {c_step:.0f} | {1e3 * t_render:.0f} | {1e3 * t_model:.0f} | "
                   f"{1e3 * t_solve:.1f} | {1e3 * t_opt:.2f} | {ratio} |", flush=True)
+            rows.append({"stage": number, "prompts": P, "step_s": t_step, "compile_s": c_step, "render_s": t_render,
+                         "model_s": t_model, "solve_s": t_solve, "optimiser_s": t_opt})
+    if args.json is not None:
+        args.json.write_text(json.dumps({"bench": "pipeline", "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":

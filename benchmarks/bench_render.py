@@ -14,6 +14,7 @@ memory for the fwd+bwd program, and the naive/binned ratios. The naive renderer 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import sys
@@ -113,7 +114,10 @@ def main(argv=None):
     ap.add_argument("--naive-limit", type=float, default=None,
                     help="time ONE naive fwd+bwd call (after compiling it) and give up after this many seconds, "
                          "printing the lower bound (> limit) and the ratio's lower bound; skips the naive forward")
+    ap.add_argument("--no-naive", action="store_true", help="time the binned renderer only")
+    ap.add_argument("--json", type=Path, default=None, help="also write the binned rows to this JSON file (benchmarks/ab.py)")
     args = ap.parse_args(argv)
+    rows = []
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; {args.views} views; median of {args.repeats} after warm-up")
     cams, lights = R.sample_cameras(jax.random.PRNGKey(0), args.views)
     header = f"{'mesh':>6} {'faces':>7} {'res':>4} | {'renderer':>8} {'compile s':>9} {'fwd s':>8} {'fwd+bwd s':>9} {'Mpairs/s':>9} {'temp MB':>8} | {'fwd x':>6} {'bwd x':>6}"
@@ -129,7 +133,10 @@ def main(argv=None):
                 warnings.simplefilter("error", R.RenderCapacityWarning)
                 c, f, b, mem = bench(V, F, cams, lights, res, R.render, settings, args.repeats)
             row = f"{name:>6} {F.shape[0]:>7} {res:>4} | {'binned':>8} {c:>9.1f} {f:>8.3f} {b:>9.3f} {pairs / b / 1e6:>9.0f} {mem / 2**20:>8.0f} |"
-            print(row + f"   (K={settings.faces_per_pixel}, pair_capacity={settings.pair_capacity})", flush=True)
+            print(row + f"   (pair_capacity={settings.pair_capacity})", flush=True)
+            rows.append({"mesh": name, "faces": int(F.shape[0]), "res": res, "compile_s": c, "fwd_s": f, "fwd_bwd_s": b})
+            if args.no_naive:
+                continue
             if pairs <= args.naive_max_pairs and args.naive_limit is not None:
                 cn, bn, done = naive_once(V, F, cams, lights, res, settings, limit=args.naive_limit)
                 shown = f"{bn:.1f}" if done else f">{bn:.0f}"
@@ -144,6 +151,8 @@ def main(argv=None):
                 )
             else:
                 print(f"{name:>6} {F.shape[0]:>7} {res:>4} | {'naive':>8} skipped: {pairs:.2g} face-pixel pairs > --naive-max-pairs")
+    if args.json is not None:
+        args.json.write_text(json.dumps({"bench": "render", "rows": rows}, indent=1))
     return 0
 
 

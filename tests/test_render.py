@@ -538,3 +538,75 @@ def test_default_gradient_matches_all_faces_at_20k_faces_64px(name):
         V, F = icosphere(5, 0.9)
     cos = _gradient_cosine(V, F, 64, 2, seed=23)
     assert cos >= 0.95, cos
+
+
+# ------------------------------------------------------------------------------------------------
+# The exact selection (the default): every face within the blur radius, however many
+
+
+def _default_creature():
+    from posealign_jax.priors import world
+
+    mesh = world.make_creature("teddy_bear", "sitting", seed=world.HELD_OUT.seed_start, target_faces=2500)
+    return jnp.asarray(mesh.vertices, jnp.float32), jnp.asarray(mesh.faces)
+
+
+def test_exact_selection_equals_all_faces_where_pixels_hold_more_than_k_faces():
+    """The default creature from the pipeline's cameras at 32²: up to hundreds of faces per pixel, far above K."""
+    V, F = _default_creature()
+    cams, lights = cams_from_key(31, 2)
+    settings = R.plan_capacity(V, F, cams, resolution=32)
+    a = R.render(V, F, cams, resolution=32, lights=lights, settings=settings)
+    assert int(np.max(a.max_pixel_faces)) > 2 * settings.faces_per_pixel
+    b = R.render_all_faces(V, F, cams, resolution=32, lights=lights, settings=settings)
+    for name in ("rgb", "alpha", "depth"):
+        np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=2e-5, err_msg=name)
+    wr, wa = _loss_weights(2, 32, seed=31)
+
+    def loss(render):
+        def value(V):
+            out = render(V, F, cams, resolution=32, lights=lights, settings=settings)
+            return jnp.sum(out.rgb * wr) + jnp.sum(out.alpha * wa)
+
+        return value
+
+    ga = np.asarray(jax.jit(jax.grad(loss(R.render)))(V), np.float64)
+    gb = np.asarray(jax.jit(jax.grad(loss(R.render_all_faces)))(V), np.float64)
+    assert float(np.sum(ga * gb) / np.linalg.norm(ga) / np.linalg.norm(gb)) >= 0.9999
+    np.testing.assert_allclose(ga, gb, rtol=1e-3, atol=1e-3 * float(np.abs(gb).max()))
+
+
+def test_default_gradient_matches_all_faces_on_the_default_creature():
+    """Cosine ≥ 0.99 on the default job's shapes (4 views at 32²) against the dense top-K pass with K = every face
+    within the blur radius (the all-faces result, through the other pass's formulas); K = 32 misses it."""
+    V, F = _default_creature()
+    cams, lights = cams_from_key(32, 4)
+    exact = R.plan_capacity(V, F, cams, resolution=32, headroom=1.0)
+    top_k = dataclasses.replace(exact, selection="top_k")
+    need = int(np.max(R.render(V, F, cams, resolution=32, lights=lights, settings=exact).max_pixel_faces))
+    assert need > top_k.faces_per_pixel
+    wr, wa = _loss_weights(4, 32, seed=32)
+
+    def grad(settings):
+        def loss(V):
+            o = R.render(V, F, cams, resolution=32, lights=lights, settings=settings)
+            return jnp.sum(o.rgb * wr) + jnp.sum(o.alpha * wa)
+
+        return np.asarray(jax.jit(jax.grad(loss))(V), np.float64)
+
+    cos = lambda a, b: float(np.sum(a * b) / np.linalg.norm(a) / np.linalg.norm(b))  # noqa: E731
+    g_ref = grad(dataclasses.replace(top_k, faces_per_pixel=need))
+    assert cos(grad(exact), g_ref) >= 0.99
+    assert cos(grad(top_k), g_ref) < 0.99  # why the exact selection is the default
+
+
+def test_selection_is_validated_and_top_k_is_still_available():
+    with pytest.raises(ValueError, match="selection"):
+        R.RasterSettings(selection="all")
+    V, F = icosphere(2, 0.8)
+    cams, lights = cams_from_key(5, 1)
+    need = int(np.max(R.render(V, F, cams, resolution=24, lights=lights).max_pixel_faces))
+    exact = R.render(V, F, cams, resolution=24, lights=lights)
+    top = R.render(V, F, cams, resolution=24, lights=lights, settings=R.RasterSettings(selection="top_k", faces_per_pixel=need))
+    np.testing.assert_allclose(exact.rgb, top.rgb, atol=2e-5)
+    np.testing.assert_array_equal(exact.n_pairs, top.n_pairs)

@@ -474,38 +474,39 @@ _gather_columns.defvjp(_gather_columns_fwd, _gather_columns_bwd)
 
 
 @jax.custom_vjp
-def _materialize(xs: tuple[Array, ...]) -> tuple[Array, ...]:
+def _materialize(xs: tuple[Array, ...], token: Int[Array, ""]) -> tuple[Array, ...]:
     """The identity on a tuple of arrays, whose cotangents the backward pass writes to memory.
 
     Without it XLA:CPU fuses the whole backward pass of the per-pair formulas into the cotangent of each of
     the 28 gathered face columns, recomputing the shared terms in every one (several times the work). A
-    conditional is a fusion boundary that XLA keeps, so its operands are computed once; both branches are the
-    identity, and the predicate only has to be data-dependent so that it is not folded away.
+    conditional is a fusion boundary that XLA keeps, so its operands are computed once. Both branches are the
+    identity; the predicate ``token >= 0`` only has to be data-dependent, so that it is not folded away, and
+    unbatched, so that a ``vmap`` (over prompts) keeps the conditional instead of turning it into a select:
+    ``token`` is an entry of the face array, which a vmap over prompts shares.
     """
     return xs
 
 
-def _materialize_fwd(xs):
-    return xs, None
+def _materialize_fwd(xs, token):
+    return xs, token
 
 
-def _materialize_bwd(_, g):
+def _materialize_bwd(token, g):
     g = tuple(g)
-    data_dependent = jnp.isfinite(g[0].reshape(-1)[0])
-    return (lax.cond(data_dependent, lambda t: t, lambda t: tuple(x + 0 for x in t), g),)
+    return lax.cond(token >= 0, lambda t: t, lambda t: tuple(x + 0 for x in t), g), None
 
 
 _materialize.defvjp(_materialize_fwd, _materialize_bwd)
 
 
-def _pair_terms(px, py, x0, y0, x1, y1, x2, y2, z0, z1, z2):
+def _pair_terms(px, py, x0, y0, x1, y1, x2, y2, z0, z1, z2, token):
     """:func:`triangle_terms` on separate component arrays: s (px), the perspective-correct barycentrics, depth."""
     e0x, e0y, e1x, e1y, e2x, e2y = x1 - x0, y1 - y0, x2 - x1, y2 - y1, x0 - x2, y0 - y2
     area2 = e0x * (y2 - y0) - e0y * (x2 - x0)
     b0 = e1x * (py - y1) - e1y * (px - x1)
     b1 = e2x * (py - y2) - e2y * (px - x2)
     b2 = e0x * (py - y0) - e0y * (px - x0)
-    area2, b0, b1, b2 = _materialize((area2, b0, b1, b2))
+    area2, b0, b1, b2 = _materialize((area2, b0, b1, b2), token)
     pos = (b0 >= 0) & (b1 >= 0) & (b2 >= 0)
     neg = (b0 <= 0) & (b1 <= 0) & (b2 <= 0)
     inside = jnp.where(area2 > 0, pos, (area2 < 0) & neg)
@@ -527,27 +528,27 @@ def _pair_terms(px, py, x0, y0, x1, y1, x2, y2, z0, z1, z2):
     lam_sum = jnp.where(lam_sum > 0, lam_sum, 1.0)
     q = [l / lam_sum / zi for l, zi in zip(lam, (z0, z1, z2))]
     q_sum = q[0] + q[1] + q[2]
-    s, l0, l1, l2, z = _materialize((s, q[0] / q_sum, q[1] / q_sum, q[2] / q_sum, 1.0 / q_sum))
+    s, l0, l1, l2, z = _materialize((s, q[0] / q_sum, q[1] / q_sum, q[2] / q_sum, 1.0 / q_sum), token)
     return s, [l0, l1, l2], z
 
 
-def _pair_values(px, py, c: tuple[Array, ...], light: PointLight, *, raster: RasterSettings, shade: ShadeSettings):
+def _pair_values(px, py, c: tuple[Array, ...], light: PointLight, token, *, raster: RasterSettings, shade: ShadeSettings):
     """The per-(face, pixel) terms of the aggregation, on arrays that broadcast against each other.
 
     ``px, py``: pixel centres; ``c``: the face columns of :func:`_face_columns` (gathered per pair, or all
-    faces). Returns the coverage D, ``log T = log min(1, sigmoid(−s/σ) / (1 − ε))`` (finite where T
+    faces); ``token``: an int32 scalar of the face array (see :func:`_materialize`). Returns the coverage D, ``log T = log min(1, sigmoid(−s/σ) / (1 − ε))`` (finite where T
     underflows), the depth, the shaded colour and the unit shading normal (3 arrays).
     """
     x0, y0, x1, y1, x2, y2, z0, z1, z2 = c[:9]
     tw, tn = c[9:18], c[18:]
-    s, lam, zp = _pair_terms(px, py, x0, y0, x1, y1, x2, y2, z0, z1, z2)
+    s, lam, zp = _pair_terms(px, py, x0, y0, x1, y1, x2, y2, z0, z1, z2, token)
     x = s / raster.sigma
     D = jnp.maximum(0.0, (jax.nn.sigmoid(x) - raster.eps) / (1.0 - raster.eps))
     log_t = jnp.minimum(0.0, jax.nn.log_sigmoid(-x) - math.log1p(-raster.eps))
     pw = [lam[0] * tw[k] + lam[1] * tw[3 + k] + lam[2] * tw[6 + k] for k in range(3)]
     n = [lam[0] * tn[k] + lam[1] * tn[3 + k] + lam[2] * tn[6 + k] for k in range(3)] if shade.smooth_normals else list(tn)
-    pw = list(_materialize(tuple(pw)))
-    n = list(_materialize(tuple(n)))
+    pw = list(_materialize(tuple(pw), token))
+    n = list(_materialize(tuple(n), token))
     n2 = n[0] * n[0] + n[1] * n[1] + n[2] * n[2]
     ok_n = n2 > 0
     inv_n = jnp.where(ok_n, 1.0 / jnp.sqrt(jnp.where(ok_n, n2, 1.0)), 0.0)
@@ -588,7 +589,7 @@ def shade_pairs(
     columns = _face_columns(V, Vn, F, camera, resolution=resolution, raster=raster, shade=shade)
     px = (pix % W).astype(dt) + 0.5
     py = (pix // W).astype(dt) + 0.5
-    D, log_t, zp, colour, n = _pair_values(px, py, _gather_columns(columns, face), light, raster=raster, shade=shade)
+    D, log_t, zp, colour, n = _pair_values(px, py, _gather_columns(columns, face), light, F[0, 0], raster=raster, shade=shade)
     has = (pix < n_pix) & (D > 0)
     seg = jnp.where(has, pix, n_pix)
     log_t = jnp.where(has, log_t, 0.0)
@@ -655,7 +656,7 @@ def all_faces_view(
         pc, bgc = args
         px = (pc % W).astype(V.dtype)[:, None] + 0.5
         py = (pc // W).astype(V.dtype)[:, None] + 0.5
-        D, log_t, zp, colour, n = _pair_values(px, py, columns, light, raster=raster, shade=shade)
+        D, log_t, zp, colour, n = _pair_values(px, py, columns, light, F[0, 0], raster=raster, shade=shade)
         has = drawable & (D > 0)
         zmin = lax.stop_gradient(jnp.min(jnp.where(has, zp, jnp.inf), axis=-1, keepdims=True))
         zmin = jnp.where(jnp.isfinite(zmin), zmin, 0.0)
