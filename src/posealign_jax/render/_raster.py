@@ -518,7 +518,8 @@ def _pair_terms(px, py, x0, y0, x1, y1, x2, y2, z0, z1, z2, token):
         dx, dy = px - (ax + t * ex), py - (ay + t * ey)
         return dx * dx + dy * dy
 
-    d2 = jnp.minimum(jnp.minimum(segment_d2(x0, y0, e0x, e0y), segment_d2(x1, y1, e1x, e1y)), segment_d2(x2, y2, e2x, e2y))
+    d2 = jnp.minimum(segment_d2(x0, y0, e0x, e0y), segment_d2(x1, y1, e1x, e1y))
+    d2 = jnp.minimum(d2, segment_d2(x2, y2, e2x, e2y))
     dist = _safe_sqrt(d2)
     s = jnp.where(inside, dist, -dist)
     ok = jnp.abs(area2) > 1e-12
@@ -532,12 +533,15 @@ def _pair_terms(px, py, x0, y0, x1, y1, x2, y2, z0, z1, z2, token):
     return s, [l0, l1, l2], z
 
 
-def _pair_values(px, py, c: tuple[Array, ...], light: PointLight, token, *, raster: RasterSettings, shade: ShadeSettings):
+def _pair_values(
+    px, py, c: tuple[Array, ...], light: PointLight, token, *, raster: RasterSettings, shade: ShadeSettings
+):
     """The per-(face, pixel) terms of the aggregation, on arrays that broadcast against each other.
 
     ``px, py``: pixel centres; ``c``: the face columns of :func:`_face_columns` (gathered per pair, or all
-    faces); ``token``: an int32 scalar of the face array (see :func:`_materialize`). Returns the coverage D, ``log T = log min(1, sigmoid(−s/σ) / (1 − ε))`` (finite where T
-    underflows), the depth, the shaded colour and the unit shading normal (3 arrays).
+    faces); ``token``: an int32 scalar of the face array (see :func:`_materialize`). Returns the coverage D,
+    ``log T = log min(1, sigmoid(−s/σ) / (1 − ε))`` (finite where T underflows), the depth, the shaded colour
+    and the unit shading normal (3 arrays).
     """
     x0, y0, x1, y1, x2, y2, z0, z1, z2 = c[:9]
     tw, tn = c[9:18], c[18:]
