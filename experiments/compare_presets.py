@@ -5,8 +5,10 @@ prompts under each preset and seed, then writes the table of RESULTS.md's "## Pr
 the evaluator's species accuracy for the prompt's species (single views) and pose-kept rate (views whose pose is the
 source's voted pose), next to the geometry that tells a real gain from a collapse (volume relative to the source,
 mean aspect ratio, self-intersection ratio, Gaussian-curvature similarity) and the tiny CLIP's score. Every number
-is a mean over prompts and seeds (± the standard deviation over seeds of the per-seed means). A run whose volume
-fell below 50 % of the source's or whose self-intersections exceed 10 % of the faces is counted as collapsed.
+is a mean over prompts and seeds (± the standard deviation over seeds of the per-seed means). Each prompt-run is
+judged by the clean-mesh gates of its metrics.json (``evaluate.clean_mesh_gates``: aspect ratio, self-intersections,
+volume); "unclean" counts the prompt-runs that fail one, and "hits" those with species accuracy ≥ 0.75, pose kept
+≥ 0.75 and a clean mesh: a gate failure is a miss, whatever the evaluator says.
 
 Resumable: a finished run folder (all its prompts' metrics.json) is read, not rerun; a partial one is resumed.
 
@@ -28,7 +30,7 @@ from posealign_jax import run as run_cli
 
 PRESETS = ("posealign", "no_sharing", "meshup", "textdeformer", "no_stage1")
 SECTION = "## Presets on the default job"
-COLLAPSE_VOLUME, COLLAPSE_SELF_INTERSECTION = 0.5, 0.10
+HIT_SPECIES, HIT_POSE = 0.75, 0.75
 COLUMNS = (
     ("species_accuracy", "species acc."),
     ("pose_kept", "pose kept"),
@@ -89,8 +91,27 @@ def _metric(m: dict, key: str):
     return None
 
 
+def is_clean(m: dict) -> bool:
+    """Whether a prompt-run's metrics.json passes every clean-mesh gate (no gates recorded: not clean)."""
+    return bool((m.get("gates") or {}).get("clean", False))
+
+
+def is_hit(m: dict) -> bool:
+    """The default job's target for one prompt-run: the prompted species, the source's pose kept, a clean mesh."""
+    sp, pose = _metric(m, "species_accuracy"), _metric(m, "pose_kept")
+    return sp is not None and pose is not None and sp >= HIT_SPECIES and pose >= HIT_POSE and is_clean(m)
+
+
+def _gate_cell(m: dict) -> str:
+    g = m.get("gates")
+    if not g:
+        return "no gates"
+    failed = [k.replace("self_intersection", "self-int") for k in ("aspect", "self_intersection", "volume") if not g[k]]
+    return "clean" if not failed else "fails " + "+".join(failed)
+
+
 def summarise(rows: dict[str, dict[int, list[dict]]]) -> dict[str, dict]:
-    """Per preset: mean over prompts and seeds, std over seeds of per-seed means, collapse counts."""
+    """Per preset: mean over prompts and seeds, std over seeds of per-seed means, unclean and hit counts."""
     out = {}
     for preset, by_seed in rows.items():
         s: dict[str, dict] = {}
@@ -101,13 +122,15 @@ def summarise(rows: dict[str, dict[int, list[dict]]]) -> dict[str, dict]:
                 if vals:
                     per_seed.append(float(np.mean(vals)))
             s[key] = (float(np.mean(per_seed)), float(np.std(per_seed))) if per_seed else None
-        collapsed = total = 0
+        unclean = hits = total = 0
         for ms in by_seed.values():
             for m in ms:
                 total += 1
-                vol, si = _metric(m, "volume_ratio"), _metric(m, "self_intersection_ratio")
-                collapsed += int((vol is not None and vol < COLLAPSE_VOLUME) or (si is not None and si > COLLAPSE_SELF_INTERSECTION))
-        s["collapsed"] = (collapsed, total)
+                clean = is_clean(m)
+                unclean += int(not clean)
+                hits += int(is_hit(m))
+        s["unclean"] = (unclean, total)
+        s["hits"] = (hits, total)
         s["seeds"] = sorted(by_seed)
         out[preset] = s
     return out
@@ -117,14 +140,15 @@ def per_prompt_table(rows: dict[str, dict[int, list[dict]]]) -> list[str]:
     """Markdown lines: per preset and prompt, species accuracy / pose kept / volume ÷ source (means over seeds) and
     the evaluator's votes (species, pose) of each seed."""
     prompts = [m["prompt"] for m in next(iter(next(iter(rows.values())).values()))]
-    lines = ["Per prompt, means over seeds (species accuracy / pose kept / volume ÷ source; the evaluator's vote per seed):", "",
+    lines = ["Per prompt, means over seeds (species accuracy / pose kept / volume ÷ source; per seed the evaluator's vote "
+             "and the clean-mesh gates):", "",
              "| preset | " + " | ".join(prompts) + " |", "|---|" + "---|" * len(prompts)]
     for preset, by_seed in rows.items():
         cells = []
         for i in range(len(prompts)):
             ms = [by_seed[s][i] for s in sorted(by_seed)]
             mean = lambda k: float(np.mean([v for v in (_metric(m, k) for m in ms) if v is not None]))  # noqa: E731
-            votes = ", ".join(f"{m.get('voted_species', '?')} {m.get('voted_pose', '?')}" for m in ms)
+            votes = ", ".join(f"{m.get('voted_species', '?')} {m.get('voted_pose', '?')}, {_gate_cell(m)}" for m in ms)
             cells.append(f"{mean('species_accuracy'):.2f} / {mean('pose_kept'):.2f} / {mean('volume_ratio'):.2f} ({votes})")
         lines.append(f"| {preset} | " + " | ".join(cells) + " |")
     return lines
@@ -133,8 +157,8 @@ def per_prompt_table(rows: dict[str, dict[int, list[dict]]]) -> list[str]:
 def table(summary: dict[str, dict], *, command: str, notes: list[str]) -> str:
     fmt = lambda v: "—" if v is None else f"{v[0]:.3f} ± {v[1]:.3f}"  # noqa: E731
     lines = [SECTION, "", f"`{command}`", "",
-             "| preset | " + " | ".join(name for _, name in COLUMNS) + " | collapsed |",
-             "|---|" + "---:|" * (len(COLUMNS) + 1)]
+             "| preset | " + " | ".join(name for _, name in COLUMNS) + " | unclean | hits |",
+             "|---|" + "---:|" * (len(COLUMNS) + 2)]
     first = next(iter(summary.values()))
     cells = []
     for k, _ in COLUMNS:
@@ -143,10 +167,10 @@ def table(summary: dict[str, dict], *, command: str, notes: list[str]) -> str:
             cells.append("—" if v is None else f"{v[0]:.3f}")
         else:
             cells.append(SOURCE_IDENTITY[k])
-    lines.append("| (source mesh) | " + " | ".join(cells) + " | — |")
+    lines.append("| (source mesh) | " + " | ".join(cells) + " | — | — |")
     for preset, s in summary.items():
-        c, n = s["collapsed"]
-        lines.append(f"| {preset} | " + " | ".join(fmt(s[k]) for k, _ in COLUMNS) + f" | {c}/{n} |")
+        (u, n), (h, _) = s["unclean"], s["hits"]
+        lines.append(f"| {preset} | " + " | ".join(fmt(s[k]) for k, _ in COLUMNS) + f" | {u}/{n} | {h}/{n} |")
     lines += ["", *notes, ""]
     return "\n".join(lines)
 

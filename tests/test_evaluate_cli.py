@@ -74,6 +74,9 @@ def test_evaluate_explicit_meshes_against_hand_computed_values(files, tmp_path, 
     np.testing.assert_allclose(ident["volume_ratio"], 1.0, rtol=1e-9)
     assert big["self_intersection_ratio"] == big["source_self_intersection_ratio"] == 0.0
     assert big.get("clip_score") is None and big.get("species_accuracy") is None
+    # a similar copy is as clean as the source; its volume gate uses the source (no evaluator here)
+    assert big["gates"]["clean"] and big["gates"]["volume_reference"] == "source"
+    np.testing.assert_allclose(big["normalized_volume_ratio"], 1.0, rtol=1e-6)
     v0 = evaluate.signed_volume(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]), np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
     np.testing.assert_allclose(v0, 1 / 6)  # the unit tetrahedron, outward-oriented
 
@@ -147,3 +150,35 @@ def test_evaluate_help_names_lpips(capsys):
     assert evaluate.main(["--help"]) == 0
     text = capsys.readouterr().out
     assert "--lpips FILE" in text and "none are shipped" in text and "--run" in text and "(default 180)" in text
+
+
+def test_clean_mesh_gates_fail_each_on_its_own_figure():
+    from posealign_jax.priors import world
+
+    m = world.make_creature("pig", "standing", seed=world.HELD_OUT.seed_start, target_faces=800)
+    V0, F = np.asarray(m.vertices, np.float64), np.asarray(m.faces)
+    gates = lambda V, **kw: evaluate.clean_mesh_gates(evaluate.quality_metrics(V0, V, F), **kw)  # noqa: E731
+    assert gates(V0)["clean"] and gates(V0 * 3.0)["clean"]  # a scaled copy: same shape, same normalised volume
+    # a 6x stretch along the longest side: the faces' aspect ratios grow, and the normalised volume shrinks ~36x
+    stretch = np.ones(3)
+    stretch[np.argmax(np.ptp(V0, axis=0))] = 6.0
+    stretched = gates(V0 * stretch)
+    assert not stretched["aspect"] and not stretched["volume"] and stretched["self_intersection"] and not stretched["clean"]
+    # the mesh folded through itself: the x > 0 half mirrored onto the x < 0 side
+    folded = V0.copy()
+    folded[:, 0] = -np.abs(folded[:, 0]) * 0.5
+    g = gates(folded)
+    assert not g["self_intersection"] and not g["clean"]
+    # the volume band is about the given reference: the source is a good result only if the reference is near 1
+    assert gates(V0, reference_volume_ratio=1.9, reference="world")["volume"]
+    assert not gates(V0, reference_volume_ratio=2.1, reference="world")["volume"]
+    assert gates(V0, reference_volume_ratio=2.1, reference="world")["volume_reference"] == "world"
+
+
+def test_world_volume_reference_is_held_out_creatures_of_the_species_and_pose():
+    from posealign_jax.priors import world
+
+    src = world.make_creature("dachshund", "sitting", seed=world.HELD_OUT.seed_start, target_faces=800)
+    v0 = evaluate.signed_volume(evaluate._unit_box(src.vertices), np.asarray(src.faces))
+    pig, giraffe = (evaluate.world_volume_ratio(s, "sitting", v0, n=2) for s in ("pig", "giraffe"))
+    assert pig > giraffe > 1.0  # a pig fills its box more than a giraffe, and both more than a dachshund

@@ -156,6 +156,28 @@ def test_presets_and_defaults():
         pl.Stage2Config(guidance="nope")
 
 
+def test_rotation_regularizer_charges_rotation_and_not_stretch():
+    from posealign_jax.pipeline._stage import _regularizer
+
+    cfg = pl.Stage2Config(regularizer="none", rotation_weight=3.0)
+    th = 0.4
+    c, s = np.cos(th), np.sin(th)
+    rot = jnp.asarray([[[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]], jnp.float32)
+    stretch = jnp.asarray([np.diag([2.0, 0.5, 1.3])], jnp.float32)
+    # ‖skew(R)‖² = 2 sin²θ for a rotation by θ; a symmetric stretch has no skew part
+    np.testing.assert_allclose(_regularizer(rot, cfg), 3.0 * 2 * s**2, rtol=1e-6)
+    assert float(_regularizer(stretch, cfg)) == 0.0 and float(_regularizer(jnp.eye(3)[None], cfg)) == 0.0
+    # it adds to the paper's term; finite differences agree with its gradient
+    both = pl.Stage2Config(rotation_weight=3.0, regularizer_weight=2.0)
+    J = jnp.asarray(np.random.default_rng(0).normal(size=(5, 3, 3)) * 0.2 + np.eye(3), jnp.float64 if jax.config.x64_enabled else jnp.float32)
+    paper = pl.Stage2Config(regularizer_weight=2.0)
+    np.testing.assert_allclose(_regularizer(J, both), _regularizer(J, paper) + _regularizer(J, cfg), rtol=1e-6)
+    g = jax.grad(lambda j: _regularizer(j, cfg))(J)
+    np.testing.assert_allclose(g, 3.0 * (J - jnp.swapaxes(J, -1, -2)) / 5, rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="rotation_weight needs representation='jacobian'"):
+        pl.Stage1Config(rotation_weight=1.0)
+
+
 def test_bad_prompts_are_rejected(world):
     with pytest.raises(ValueError, match="prompt 1 is empty"):
         pl.embed_prompts(world["priors"], ["a pig", "  "], config=world["config"])

@@ -199,6 +199,22 @@ def test_zero_steps_give_back_the_input_mesh(files, capsys):
         assert np.abs(got - src).max() <= ZERO_STEP_RTOL * scale, name
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["value_origin"]["stage1.steps"] == "flag" and cfg["settings"]["run_config"]["stage1"]["steps"] == 0
+    # zero steps: the mesh is the source, so its triangles pass; its volume is judged against the prompted species'
+    # held-out creatures in the pose the evaluator voted for the source
+    for slug in ("a_giraffe", "a_pig"):
+        gates = json.loads((out / slug / "metrics.json").read_text())["gates"]
+        assert gates["aspect"] and gates["self_intersection"], gates
+        assert gates["volume_reference"].startswith("world:" + slug[2:] + "/"), gates
+        np.testing.assert_allclose(gates["volume_vs_reference"], 1.0 / gates["reference_volume_ratio"], rtol=1e-6)
+        assert gates["volume"] == (0.5 <= gates["volume_vs_reference"] <= 2.0) and gates["clean"] == gates["volume"]
+    # Stage II's SDS settings are flags, recorded in the resolved config
+    sds = ("--t-range", "0.1,0.5", "--reference-ratio", "0.25", "--sharing-bias", "1.5", "--stage2-lr", "1e-3",
+           "--regularizer-weight", "7", "--rotation-weight", "40")
+    out2 = files["root"] / "zero_sds_flags"
+    assert main(args_for(files["bundle"], files["mesh"], out2, *zero, *sds)) == 0
+    s2 = json.loads((out2 / "config.json").read_text())["settings"]["run_config"]["stage2"]
+    assert s2["t_range"] == [0.1, 0.5] and s2["reference_ratio"] == 0.25 and s2["sharing"]["log_bias"] == 1.5
+    assert s2["learning_rate"] == 1e-3 and s2["regularizer_weight"] == 7.0 and s2["rotation_weight"] == 40.0
     # the folder policy on a folder this tool wrote: refused without a flag, replaced with --overwrite
     capsys.readouterr()
     assert main(args_for(files["bundle"], files["mesh"], out, *zero)) == 2
@@ -329,12 +345,17 @@ def _bad_cases(files, tmp_path):
         "zero views": (["--mesh", mesh, "--model", bundle, "--views", "0"], "--views"),
         "preset without Stage I": (["--mesh", mesh, "--model", bundle, "--preset", "meshup", "--stage1-steps", "3"], "no Stage I"),
         "unknown preset": (["--preset", "nope"], "invalid choice"),
+        "reversed t range": (["--mesh", mesh, "--model", bundle, "--t-range", "0.9,0.1"], "LO <= HI"),
+        "reference ratio above 1": (["--mesh", mesh, "--model", bundle, "--reference-ratio", "1.5"], "--reference-ratio"),
+        "zero learning rate": (["--mesh", mesh, "--model", bundle, "--stage2-lr", "0"], "--stage2-lr"),
+        "negative regulariser weight": (["--mesh", mesh, "--model", bundle, "--regularizer-weight", "-1"], "--regularizer-weight"),
     }
 
 
 @pytest.mark.parametrize("case", ["missing mesh", "unreadable mesh", "empty prompt", "unknown species", "weights folder without weights",
                                   "corrupted bundle", "bad CLIP folder", "tiny priors absent", "too many devices", "zero views",
-                                  "preset without Stage I", "unknown preset"])
+                                  "preset without Stage I", "unknown preset", "reversed t range", "reference ratio above 1",
+                                  "zero learning rate", "negative regulariser weight"])
 def test_bad_input_is_one_line_and_exit_2(case, files, tmp_path, capsys, no_shipped_tiny):
     argv, expected = _bad_cases(files, tmp_path)[case]
     out = tmp_path / "out"

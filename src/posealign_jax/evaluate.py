@@ -16,6 +16,11 @@ Metrics of each deformed mesh (paper Tables 1-3, in the source's normalised fram
   (the pipeline's camera distribution) that the evaluator classifies as the prompt's species; ``pose_kept`` —
   fraction of those views whose predicted pose equals the source's pose voted over the same views;
   ``source_species_accuracy`` — the species accuracy of the undeformed source for the same prompt (the baseline).
+* ``gates`` — the clean-mesh gates (:func:`clean_mesh_gates`): mean aspect ratio ≤ 2× the source's,
+  self-intersections ≤ 2 % of the faces (beyond the source's own), and a volume within 0.5–2× of a reference, both
+  meshes scaled into [-1, 1]³ by their bounding boxes (``normalized_volume_ratio``): in the tiny world (the prompt
+  names one species, the evaluator voted the source's pose) the mean volume of held-out world creatures of that
+  species in that pose against the source's, scaled the same way; otherwise the source's own volume. ``gates["clean"]`` is all three; a result that fails it is a miss whatever the evaluator says.
 * ``lpips`` (with ``--lpips FILE``): mean over ``lpips_views`` of the CLIP-score azimuths, rendered at
   ``lpips_size`` pixels, of the LPIPS distance between the source's render and the deformed mesh's
   (``models.lpips_distance``: AlexNet or VGG-16 trunk). No LPIPS weights are shipped; the file is the state dict
@@ -58,6 +63,10 @@ class UsageError(Exception):
 
 # --- metrics -----------------------------------------------------------------------------------------------------------
 
+#: clean-mesh gates: aspect ratio ≤ ASPECT × the source's, self-intersections ≤ the source's + SELF_INTERSECTION,
+#: volume within VOLUME_BAND × the reference volume ratio; WORLD_VOLUME_CREATURES held-out creatures set the reference.
+GATE_ASPECT, GATE_SELF_INTERSECTION, GATE_VOLUME_BAND, WORLD_VOLUME_CREATURES = 2.0, 0.02, (0.5, 2.0), 4
+
 
 def signed_volume(V: Float[np.ndarray, "V 3"], F: Int[np.ndarray, "F 3"]) -> float:
     """Signed volume ``Σ_f v0 · (v1 × v2) / 6`` of a closed, outward-oriented mesh (float64)."""
@@ -76,6 +85,7 @@ def quality_metrics(V0: Float[np.ndarray, "V 3"], V1: Float[np.ndarray, "V 3"], 
             return None
 
     vol0, vol1 = signed_volume(V0, F), signed_volume(V1, F)
+    n0, n1 = signed_volume(_unit_box(V0), F), signed_volume(_unit_box(V1), F)
     return {
         "gaussian_curvature_similarity": safe(geometry.gaussian_curvature_similarity, V0, V1, F),
         "mean_aspect_ratio": safe(geometry.mean_aspect_ratio, V1, F),
@@ -85,7 +95,50 @@ def quality_metrics(V0: Float[np.ndarray, "V 3"], V1: Float[np.ndarray, "V 3"], 
         "volume_ratio": vol1 / vol0 if abs(vol0) > 1e-12 else None,
         "volume": vol1,
         "source_volume": vol0,
+        "normalized_volume_ratio": n1 / n0 if abs(n0) > 1e-12 else None,
     }
+
+
+def _unit_box(V: Float[np.ndarray, "V 3"]) -> np.ndarray:
+    """``V`` centred on its bounding box and scaled so that its longest side spans [-1, 1] (as loaded meshes are)."""
+    V = np.asarray(V, np.float64)
+    lo, hi = V.min(0), V.max(0)
+    half = float(np.max(hi - lo)) / 2.0
+    return (V - (lo + hi) / 2.0) / (half if half > 0 else 1.0)
+
+
+def world_volume_ratio(species: str, pose: str, source_volume: float, *, n: int = WORLD_VOLUME_CREATURES) -> float:
+    """Mean signed volume of ``n`` held-out tiny-world creatures of ``species`` in ``pose`` (each scaled into
+    [-1, 1]³ by its bounding box; seeds after the first held-out one) divided by ``source_volume`` (the source's,
+    scaled the same way)."""
+    from .priors import world
+
+    vols = []
+    for k in range(1, n + 1):
+        m = world.make_creature(species, pose, seed=world.HELD_OUT.seed_start + k)
+        vols.append(signed_volume(_unit_box(m.vertices), np.asarray(m.faces)))
+    return float(np.mean(vols)) / source_volume
+
+
+def clean_mesh_gates(result: dict[str, Any], *, reference_volume_ratio: float | None = None,
+                     reference: str = "source") -> dict[str, Any]:
+    """The clean-mesh gates of one result of :func:`quality_metrics` (plus its keys): each gate's verdict, the
+    figures it compared, and ``clean`` = all three. ``reference_volume_ratio`` is the volume ratio a correct
+    deformation should have (None: 1, the source's own volume); ``reference`` names where it came from."""
+    aspect, aspect0 = result.get("mean_aspect_ratio"), result.get("source_mean_aspect_ratio")
+    si, si0 = result["self_intersection_ratio"], result.get("source_self_intersection_ratio") or 0.0
+    vol = result.get("normalized_volume_ratio")
+    ref = 1.0 if reference_volume_ratio is None else float(reference_volume_ratio)
+    vol_rel = None if vol is None or ref <= 0 else vol / ref
+    lo, hi = GATE_VOLUME_BAND
+    gates = {
+        "aspect": aspect is not None and aspect0 is not None and aspect <= GATE_ASPECT * aspect0,
+        "self_intersection": si <= si0 + GATE_SELF_INTERSECTION,
+        "volume": vol_rel is not None and lo <= vol_rel <= hi,
+    }
+    return {**gates, "clean": all(gates.values()), "aspect_limit": None if aspect0 is None else GATE_ASPECT * aspect0,
+            "self_intersection_limit": si0 + GATE_SELF_INTERSECTION, "volume_vs_reference": vol_rel,
+            "reference_volume_ratio": ref, "volume_reference": reference if reference_volume_ratio is not None else "source"}
 
 
 def clip_score_cameras(views: int):
@@ -253,6 +306,16 @@ def compute_metrics(
                 r["species"] = None  # the prompt names no (or several) tiny-world species
                 continue
             r.update(evaluator_metrics(evaluator, src, im, species=species))
+    refs: dict[tuple[str, str], float] = {}
+    for r in results:
+        sp, pose = r.get("species"), r.get("source_pose")
+        if sp is not None and pose is not None and r["source_volume"] > 0:
+            if (sp, pose) not in refs:
+                refs[(sp, pose)] = world_volume_ratio(sp, pose, signed_volume(_unit_box(V0), F))
+            r["gates"] = clean_mesh_gates(r, reference_volume_ratio=refs[(sp, pose)],
+                                          reference=f"world:{sp}/{pose} ({WORLD_VOLUME_CREATURES} held-out creatures)")
+        else:
+            r["gates"] = clean_mesh_gates(r)
     if "lpips" in images:
         src = images["lpips"][0]
         for r, im in zip(results, images["lpips"][1:]):
@@ -530,7 +593,15 @@ TABLE_COLUMNS = (
     ("species_accuracy", "species", "{:.2f}"),
     ("pose_kept", "pose kept", "{:.2f}"),
     ("lpips", "LPIPS", "{:.3f}"),
+    ("clean", "clean mesh", "{}"),
 )
+
+
+def _gate_text(gates: dict[str, Any] | None) -> str | None:
+    if gates is None:
+        return None
+    failed = [k for k in ("aspect", "self_intersection", "volume") if not gates[k]]
+    return "yes" if not failed else "no (" + ", ".join(failed) + ")"
 
 
 def format_table(results: Sequence[dict[str, Any]]) -> str:
@@ -538,6 +609,7 @@ def format_table(results: Sequence[dict[str, Any]]) -> str:
     columns = [c for c in TABLE_COLUMNS if c[0] != "lpips" or any(r.get("lpips") is not None for r in results)]
     rows = [[h for _, h, _ in columns]]
     for r in results:
+        r = {**r, "clean": _gate_text(r.get("gates"))}
         rows.append([fmt.format(r[k]) if r.get(k) is not None else "-" for k, _, fmt in columns])
     widths = [max(len(row[c]) for row in rows) for c in range(len(columns))]
     return "\n".join("  ".join(cell.ljust(w) for cell, w in zip(row, widths)).rstrip() for row in rows)

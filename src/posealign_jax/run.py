@@ -56,7 +56,9 @@ DEFAULT_PROMPTS = ("a giraffe", "a horse", "a pig")
 DEFAULT_SPECIES, DEFAULT_POSE, DEFAULT_FACES = "teddy_bear", "sitting", 2500
 DEFAULT_OUT = Path("runs") / "default"
 CONFIG, SOURCE, CHECKPOINTS = "config.json", "source.obj", "checkpoints"
-RECOMMENDED_KEYS = ("resolution", "stage1_steps", "stage1_views", "stage2_steps", "stage2_views", "guidance_scale")
+RECOMMENDED_KEYS = ("resolution", "stage1_steps", "stage1_views", "stage2_steps", "stage2_views", "guidance_scale",
+                    "t_range", "reference_ratio", "sharing_log_bias", "stage2_learning_rate", "regularizer_weight",
+                    "rotation_weight")
 STAGE_NAMES = {1: "Stage I", 2: "Stage II"}
 INTERRUPTED = 130
 
@@ -102,6 +104,24 @@ def _parser() -> argparse.ArgumentParser:
                    help="render size of both stages (default: the tiny bundle's recommendation, else each model's input size)")
     p.add_argument("--guidance-scale", type=float, default=None, metavar="S",
                    help="classifier-free guidance scale of the SDS stages (default: the tiny bundle's recommendation, else 100)")
+    p.add_argument("--t-range", type=_t_range, default=None, metavar="LO,HI",
+                   help="SDS timesteps as fractions of T, drawn uniformly in [LO, HI] (default: the tiny bundle's "
+                   "recommendation, else 0.02,0.98)")
+    p.add_argument("--reference-ratio", type=float, default=None, metavar="R",
+                   help="pose-aligned SDS: the reference branch is noised to floor(R * t) (default: the tiny bundle's "
+                   "recommendation, else the paper's 0.5)")
+    p.add_argument("--sharing-bias", type=float, default=None, metavar="B",
+                   help="pose-aligned SDS: added to the target's attention scores on the reference's keys; > 0 weights the "
+                   "reference (the source's pose) more (default: the tiny bundle's recommendation, else 0)")
+    p.add_argument("--stage2-lr", type=float, default=None, metavar="LR",
+                   help="Stage II's Adam learning rate (default: the tiny bundle's recommendation, else the paper's 2.5e-3)")
+    p.add_argument("--regularizer-weight", type=float, default=None, metavar="W",
+                   help="weight of Stage II's Jacobian regulariser (default: the tiny bundle's recommendation, else the "
+                   "preset's: 1e3 for posealign)")
+    p.add_argument("--rotation-weight", type=float, default=None, metavar="W",
+                   help="weight of Stage II's rotation regulariser, W * mean |skew(J)|^2 over faces: it resists parts "
+                   "turning away from the source's orientation and leaves stretch free (default: the tiny bundle's "
+                   "recommendation, else 0 = off)")
     p.add_argument("--seed", type=int, default=0, help="run seed: prompt i of stage n uses fold_in(fold_in(PRNGKey(seed), n), i) (default: 0)")
     p.add_argument("--up", default=None, metavar="AXIS",
                    help="the --mesh file's up axis (x, y, z, -x, -y, -z), re-oriented to +y (default: y)")
@@ -124,6 +144,16 @@ def _parser() -> argparse.ArgumentParser:
 
 
 # --- small helpers -----------------------------------------------------------------------------------------------------
+
+
+def _t_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give two fractions LO,HI, e.g. 0.02,0.98") from None
+    if not 0.0 <= lo <= hi <= 1.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: need 0 <= LO <= HI <= 1")
+    return lo, hi
 
 
 def slugify(text: str) -> str:
@@ -186,6 +216,16 @@ def _check_flags(args) -> None:
         raise UsageError("--picture-size must be at least 16 and --turntable-frames at least 1")
     if args.guidance_scale is not None and not (np.isfinite(args.guidance_scale) and args.guidance_scale > 0):
         raise UsageError(f"--guidance-scale {args.guidance_scale}: give a positive number")
+    if args.stage2_lr is not None and not (np.isfinite(args.stage2_lr) and args.stage2_lr > 0):
+        raise UsageError(f"--stage2-lr {args.stage2_lr}: give a positive number")
+    if args.regularizer_weight is not None and not (np.isfinite(args.regularizer_weight) and args.regularizer_weight >= 0):
+        raise UsageError(f"--regularizer-weight {args.regularizer_weight}: give a non-negative number")
+    if args.rotation_weight is not None and not (np.isfinite(args.rotation_weight) and args.rotation_weight >= 0):
+        raise UsageError(f"--rotation-weight {args.rotation_weight}: give a non-negative number")
+    if args.sharing_bias is not None and not np.isfinite(args.sharing_bias):
+        raise UsageError(f"--sharing-bias {args.sharing_bias}: give a finite number")
+    if args.reference_ratio is not None and not 0.0 <= args.reference_ratio <= 1.0:
+        raise UsageError(f"--reference-ratio {args.reference_ratio}: give a number in [0, 1]")
 
 
 def _devices(spec: str | None):
@@ -386,6 +426,22 @@ def resolve_config(preset: str, args, recommended: dict[str, Any]):
         }
         if st.uses_diffusion:
             changes["guidance_scale"] = pick(args.guidance_scale, "guidance_scale", st.guidance_scale, f"stage{n}.guidance_scale")
+            t_range = pick(args.t_range, "t_range", st.t_range, f"stage{n}.t_range")
+            changes["t_range"] = tuple(float(x) for x in t_range)
+            changes["reference_ratio"] = pick(args.reference_ratio, "reference_ratio", st.reference_ratio, f"stage{n}.reference_ratio")
+            bias = pick(args.sharing_bias, "sharing_log_bias", st.sharing.log_bias, f"stage{n}.sharing.log_bias")
+            changes["sharing"] = dataclasses.replace(st.sharing, log_bias=float(bias))
+        if n == 2:
+            changes["learning_rate"] = pick(args.stage2_lr, "stage2_learning_rate", st.learning_rate, "stage2.learning_rate")
+            if st.regularizer != "none":
+                changes["regularizer_weight"] = pick(args.regularizer_weight, "regularizer_weight", st.regularizer_weight,
+                                                     "stage2.regularizer_weight")
+            elif args.regularizer_weight is not None:
+                raise UsageError(f"--regularizer-weight: preset {preset!r} has no Jacobian regulariser")
+            if st.representation == "jacobian":
+                changes["rotation_weight"] = pick(args.rotation_weight, "rotation_weight", st.rotation_weight, "stage2.rotation_weight")
+            elif args.rotation_weight is not None:
+                raise UsageError(f"--rotation-weight: preset {preset!r} optimises no Jacobians in Stage II")
         try:
             stages[n] = dataclasses.replace(st, **changes)
         except ValueError as err:

@@ -46,7 +46,11 @@ class StageConfig:
       reference_prompt: ``"same"`` (the prompt's states) or ``"base"`` (the run's base prompt) for the reference.
       sharing: the U-Net's reference-sharing options.
       regularizer: ``"none"``, ``"paper"`` (``weight · mean‖J − I‖_F``) or ``"anchors"`` (``weight · mean((J − I)²)``).
-      regularizer_weight: its weight. camera: the camera distribution.
+      regularizer_weight: its weight.
+      rotation_weight: weight of the rotation regulariser ``w · mean_i ‖skew(J_i)‖²_F``, ``skew(J) = (J − Jᵀ)/2``:
+        each face's rotation away from the source (to first order; ``J = I`` at the source), leaving stretch free,
+        so that parts may change their proportions but not their orientation, i.e. the pose (ours; 0 = off).
+      camera: the camera distribution.
       raster: renderer settings; None = planned with ``plan_capacity`` before the loop.
     """
 
@@ -66,6 +70,7 @@ class StageConfig:
     sharing: Sharing = Sharing()
     regularizer: str = "none"
     regularizer_weight: float = 0.0
+    rotation_weight: float = 0.0
     camera: CameraConfig = CameraConfig()
     raster: RasterSettings | None = None
 
@@ -89,7 +94,7 @@ class StageConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{type(self).__name__}.{name} must be a positive finite number, got {v!r}")
-        for name in ("directional_weight", "regularizer_weight"):
+        for name in ("directional_weight", "regularizer_weight", "rotation_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{type(self).__name__}.{name} must be a non-negative finite number, got {v!r}")
@@ -101,6 +106,8 @@ class StageConfig:
             raise ValueError(f"{type(self).__name__}.reference_ratio must lie in [0, 1], got {self.reference_ratio}")
         if self.regularizer != "none" and self.representation != "jacobian":
             raise ValueError(f"{type(self).__name__}: regularizer={self.regularizer!r} needs representation='jacobian'")
+        if self.rotation_weight > 0 and self.representation != "jacobian":
+            raise ValueError(f"{type(self).__name__}: rotation_weight needs representation='jacobian'")
         if not isinstance(self.sharing, Sharing):
             raise ValueError(f"{type(self).__name__}.sharing must be a Sharing, got {type(self.sharing).__name__}")
 

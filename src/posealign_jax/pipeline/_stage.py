@@ -160,15 +160,19 @@ def _delta_vertices(system: PoissonSystem, kind: str, d: Array) -> Float[Array, 
 
 
 def _regularizer(r: Array, config: StageConfig) -> Float[Array, ""]:
+    rot = jnp.zeros((), r.dtype)
+    if config.rotation_weight > 0:
+        skew = 0.5 * (r - jnp.swapaxes(r, -1, -2))
+        rot = config.rotation_weight * jnp.mean(jnp.sum(skew * skew, axis=(-2, -1)))
     if config.regularizer == "none" or config.regularizer_weight == 0:
-        return jnp.zeros((), r.dtype)
+        return rot
     d = r - jnp.eye(3, dtype=r.dtype)
     if config.regularizer == "anchors":
-        return config.regularizer_weight * jnp.mean(d * d)
+        return rot + config.regularizer_weight * jnp.mean(d * d)
     n2 = jnp.sum(d * d, axis=(-2, -1))
     pos = n2 > 0
     norms = jnp.where(pos, jnp.sqrt(jnp.where(pos, n2, 1.0)), 0.0)  # ‖0‖ has the subgradient 0, not NaN
-    return config.regularizer_weight * jnp.mean(norms)
+    return rot + config.regularizer_weight * jnp.mean(norms)
 
 
 def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, settings, resolution):
