@@ -1,4 +1,4 @@
-"""Drag: optimistix Gauss–Newton vs the paper's 300 Adam steps, same energy, same run.
+"""Drag: Gauss–Newton vs the paper's 300 Adam steps, same energy, same run.
 
 Run:  .venv/bin/python benchmarks/bench_drag.py [--write]
 
@@ -88,7 +88,7 @@ def main() -> None:
     lines = [
         SECTION,
         "",
-        "`.venv/bin/python benchmarks/bench_drag.py --write` — optimistix Gauss–Newton (`solver=\"optimistix\"`) vs 300 Adam",
+        "`.venv/bin/python benchmarks/bench_drag.py --write` — Gauss–Newton (`solver=\"gauss_newton\"`) vs 300 Adam",
         "steps (`solver=\"adam\"`) on the same energy and constraints, same run, float64, "
         f"{platform.machine()} CPU ({jax.default_backend()}), shared by other jobs (timings noisy; best of {REPEATS} GN / {ADAM_REPEATS} Adam warm runs,",
         "compile time excluded and listed). Handles: top vertex + one-ring moved by (0.15, 0.10, 0); anchors: lowest 5% of vertices.",

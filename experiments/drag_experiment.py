@@ -1,4 +1,4 @@
-"""Drag deformation: Laplacian vs Jacobian (optimistix Gauss–Newton) vs ARAP (libigl), same constraints.
+"""Drag deformation: Laplacian vs Jacobian (Gauss–Newton) vs ARAP (libigl), same constraints.
 
 Run:  .venv/bin/python experiments/drag_experiment.py [--out experiments/drag_runs]
 
@@ -198,7 +198,7 @@ def markdown(results: dict, cfg: ExperimentConfig, out_dir: Path) -> str:
         "",
         "`.venv/bin/python experiments/drag_experiment.py` (float64, CPU). Handles: the top vertex and its",
         f"one-ring displaced by {cfg.displacement} (normalised units); anchors: the lowest {cfg.anchor_fraction:.0%} of",
-        "vertices. Laplacian/Jacobian: `pipeline.drag` (optimistix Gauss–Newton, default weights: w_h = 1,",
+        "vertices. Laplacian/Jacobian: `pipeline.drag` (Gauss–Newton, default weights: w_h = 1,",
         "w_a = 10, λ = 1e-6). ARAP: libigl spokes ARAP, hard constraints, 50 iterations from the Laplacian result.",
         "Area distortion: area-weighted mean |log(a'/a)|; angle distortion: mean |Δθ| over corners (°).",
         "",

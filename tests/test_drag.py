@@ -321,3 +321,116 @@ def test_cli_subprocess_error_has_no_traceback(small_obj, tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "Traceback" not in proc.stderr
     assert "both a handle and an anchor" in proc.stderr
+
+
+# --- ill-conditioned and failing solves -------------------------------------------------------------
+
+
+def close_pairs(V, below):
+    """Vertex pairs (i, j), i < j, closer than ``below`` (normalised units)."""
+    dist = np.linalg.norm(V[:, None] - V[None], axis=-1) + np.eye(len(V)) * 9.0
+    i, j = np.nonzero(np.triu(dist < below))
+    return np.stack([i, j], axis=1)
+
+
+def split_edge_sphere(gap):
+    """An icosphere (642 vertices) with one bottom edge split ``gap`` from its lowest end, and the
+    indices (in the cleaned mesh) of that end and of the new vertex."""
+    ico = trimesh.creation.icosphere(subdivisions=3)
+    V, F = np.asarray(ico.vertices), np.asarray(ico.faces)
+    a = int(np.argmin(V[:, 1]))
+    b = int(next(v for v in F[np.flatnonzero((F == a).any(1))[0]] if v != a))
+    p = V[a] + gap * (V[b] - V[a]) / np.linalg.norm(V[b] - V[a])
+    n = len(V)
+    faces = []
+    for f in F.tolist():
+        if a in f and b in f:  # the two faces on the edge become four, keeping their orientation
+            faces += [[n if v == b else v for v in f], [n if v == a else v for v in f]]
+        else:
+            faces.append(f)
+    mesh = mesh_from_arrays(np.vstack([V, p]), np.array(faces))
+    W = np.asarray(mesh.vertices)
+    near = lambda q: int(np.argmin(np.linalg.norm(W - q, axis=1)))
+    return mesh, near(V[a]), near(p)
+
+
+def test_close_anchors_on_the_chair_converge(x64_global):
+    """Chair legs: one handle at the top, 20 anchors at the feet and on the legs, three pairs of
+    them 2.3e-4 apart (the reduced problem's condition number is ~1e9)."""
+    mesh = load_mesh(SHARED_MESHES / "chair1.obj")
+    V = np.asarray(mesh.vertices)
+    pairs = close_pairs(V, 3e-4)
+    assert len(pairs) >= 3
+    order = np.argsort(V[:, 1])
+    anchors = np.union1d(order[:14], pairs[:3].ravel())
+    handles = order[-1:]
+    system = poisson_system(mesh.vertices, mesh.faces)
+    for rep in ("laplacian", "jacobian"):
+        res = drag(mesh, handles, V[handles] + DISPLACEMENT, anchors, representation=rep, system=system)
+        assert res.handle_error < _drag.HANDLE_TOLERANCE and res.anchor_error < _drag.ANCHOR_TOLERANCE, (rep, res)
+        assert res.iterations <= 4, (rep, res.iterations)
+
+
+@pytest.mark.parametrize("gap", [1e-4, 1e-6])
+def test_anchors_a_gap_apart_settle_at_once(gap, x64_global):
+    """An anchor and a vertex ``gap`` away from it, among the other bottom vertices (redundant
+    anchors), with the Laplacian's (biharmonic) Gram matrix, the worse conditioned of the two."""
+    mesh, a, p = split_edge_sphere(gap)
+    V = np.asarray(mesh.vertices)
+    np.testing.assert_allclose(np.linalg.norm(V[a] - V[p]), gap, rtol=1e-6)
+    anchors = np.union1d(np.flatnonzero(V[:, 1] < -0.9), [a, p])
+    top = np.array([int(np.argmax(V[:, 1]))])
+    res = drag(mesh, top, V[top] + DISPLACEMENT, anchors, representation="laplacian")
+    assert res.handle_error < _drag.HANDLE_TOLERANCE and res.anchor_error < _drag.ANCHOR_TOLERANCE, res
+    assert res.iterations <= 4, res.iterations
+
+
+def test_huge_displacement_raises_drag_error(vase, x64_global):
+    handles, _, anchors = top_bottom_case(vase)
+    V = np.asarray(vase.vertices)
+    with pytest.raises(_drag.DragError, match=r"non-finite values: handle displacements up to 1e\+300"):
+        drag(vase, handles, V[handles] + [0.0, 1e300, 0.0], anchors)
+
+
+def test_cli_huge_displacement_is_one_line_exit_2(small_obj, tmp_path, capsys):
+    out = tmp_path / "huge"
+    code = main(["--mesh", str(small_obj), "--handle", "0,1:0,1e300,0", "--anchor", "5,6,7", "--out", str(out),
+                 "--representation", "laplacian"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("drag: error: ") and "non-finite" in err, err
+    assert not out.exists()
+
+
+def test_cli_unsettled_solve_is_one_line_exit_2(small_obj, tmp_path, capsys, monkeypatch):
+    solve = _drag._solve_gauss_newton
+    monkeypatch.setattr(_drag, "_solve_gauss_newton", lambda *a: solve(*a)[:3] + (jnp.bool_(False),))
+    code = main(["--mesh", str(small_obj), "--handle", "0,1:0,0.2,0", "--out", str(tmp_path / "o"), "--representation", "jacobian"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and "did not settle in 16 Gauss–Newton steps" in err, err
+
+
+def test_cli_summary_is_strict_json(small_obj, tmp_path, monkeypatch):
+    """drag.json is strict JSON even when a reported number is not finite (written as null)."""
+    monkeypatch.setattr(DragResult, "anchor_error", property(lambda self: float("nan")))
+    out = tmp_path / "strict"
+    argv = ["--mesh", str(small_obj), "--handle", "0,1:0,0.2,0", "--anchor", "5,6,7", "--out", str(out),
+            "--representation", "laplacian", "--picture-size", "64"]
+    assert main(argv) == 0
+
+    def refuse(name):
+        raise ValueError(f"drag.json holds {name}, which is not JSON")
+
+    summary = json.loads((out / "drag.json").read_text(), parse_constant=refuse)
+    assert summary["results"]["laplacian"]["anchor_error"] is None
+    assert summary["results"]["laplacian"]["handle_error"] < 1e-3
+
+
+def test_cli_malformed_mesh_is_one_line_exit_2(tmp_path, capsys):
+    bad = tmp_path / "short.obj"
+    bad.write_text("v 0 0 0\nv 1 2\nv 0 1 0\nf 1 2 3\n")
+    code = main(["--mesh", str(bad), "--handle", "0:0,0,0.1", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.count("\n") == 1 and f"{bad}: line 2: vertex 2 has 2 value(s)" in err, err

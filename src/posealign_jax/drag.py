@@ -14,7 +14,6 @@ on stderr and exit status 2.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -56,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
         help="vertices kept at their source positions (0-based file indices); repeatable",
     )
     p.add_argument("--representation", choices=("laplacian", "jacobian", "both"), default="both")
-    p.add_argument("--solver", choices=("optimistix", "adam"), default="optimistix")
+    p.add_argument("--solver", choices=("gauss_newton", "adam"), default="gauss_newton")
     p.add_argument("--regularization", type=float, default=None, help="weight of the pull toward the source representation")
     p.add_argument("--up", default=None, help="the file's up axis (x, y, z, -x, -y, -z), re-oriented to +y")
     p.add_argument("--out", type=Path, default=None, help="output folder (default runs/drag/<mesh name>); must not exist")
@@ -140,8 +139,9 @@ def run(args: argparse.Namespace) -> dict:
     """Load, solve, write meshes + picture + summary; returns the summary (UsageError on bad input)."""
     import jax
 
+    from .evaluate import write_json
     from .geometry import MeshError, load_mesh, poisson_system, save_mesh
-    from .pipeline import DragConfig, drag
+    from .pipeline import DragConfig, DragError, drag
     from .pipeline._drag_picture import drag_picture
 
     out = args.out if args.out is not None else Path("runs") / "drag" / args.mesh.stem
@@ -174,7 +174,10 @@ def run(args: argparse.Namespace) -> dict:
         results = {}
         for rep in reps:
             cfg = DragConfig(representation=rep, solver=args.solver, **options)
-            results[rep] = drag(mesh, h, targets, a, system=system, config=cfg)
+            try:
+                results[rep] = drag(mesh, h, targets, a, system=system, config=cfg)
+            except DragError as exc:  # non-finite results or an unsettled solve: one line, exit 2
+                raise UsageError(str(exc)) from None
         deformed = {rep: np.asarray(res.vertices) for rep, res in results.items()}
     finally:
         jax.config.update("jax_enable_x64", previous)
@@ -189,7 +192,10 @@ def run(args: argparse.Namespace) -> dict:
         "results": {},
     }
     for rep, res in results.items():
-        path = save_mesh(out / f"{rep}{suffix}", mesh, deformed[rep], overwrite=args.overwrite)
+        try:
+            path = save_mesh(out / f"{rep}{suffix}", mesh, deformed[rep], overwrite=args.overwrite)
+        except MeshError as exc:  # e.g. positions that overflow in the file's frame
+            raise UsageError(str(exc)) from None
         summary["results"][rep] = {
             "file": path.name,
             "handle_error": res.handle_error,
@@ -202,7 +208,7 @@ def run(args: argparse.Namespace) -> dict:
     picture = drag_picture(mesh.faces, panels, V0, h, targets, a, size=args.picture_size)
     picture.save(out / "drag.png")
     summary["picture"] = "drag.png"
-    (out / "drag.json").write_text(json.dumps(summary, indent=2) + "\n")
+    write_json(out / "drag.json", summary)  # strict JSON: a non-finite number is written as null
     return summary
 
 

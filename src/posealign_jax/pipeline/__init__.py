@@ -1,8 +1,8 @@
 """posealign_jax.pipeline"""
 
-from ._drag import DragConfig, DragResult, drag
+from ._drag import DragConfig, DragError, DragResult, drag
 
-__all__ = ["DragConfig", "DragResult", "drag"]
+__all__ = ["DragConfig", "DragError", "DragResult", "drag"]
 
 # Stage I / Stage II, multi-prompt (vmap) and sharded runs (see _config.py, _priors.py, _stage.py, _run.py).
 from ._config import (

@@ -28,21 +28,22 @@ For Jacobians ``W⁻¹Bᵀ y = ∇(L⁺ Eᵀ y)`` and the vertex change is ``L�
 ``L⁺ M L⁺ Eᵀ y``: a *biharmonic* (thin-plate) deformation, smooth at the handles. Here ``L⁺`` is the
 system's component-wise pseudo-inverse and ``E`` selects the k constrained vertices.
 
-**Solver** (``solver="optimistix"``). We solve the exact problem in that span. With
+**Solver** (``solver="gauss_newton"``). We solve the exact problem in that span. With
 ``X = L⁺ Eᵀ`` (V, k) (one multi-right-hand-side Poisson solve) and the k×k Gram matrix
 ``Q = E S D W⁻¹ Dᵀ X`` (a second solve; ``D`` maps r to the Poisson right-hand side, ``S`` solves),
 the energy becomes ``Σ_c ‖w ⊙ (Q y_c + T t_c − d_c)‖² + λ ‖Q^{1/2} y_c‖²`` per coordinate c, with
 ``d`` the constrained vertices' required displacements and ``T`` (k, C') assigning each constrained
 vertex its component's translation — a dense least-squares problem with 2k residuals and k + C'
-unknowns, independent of the mesh size (``‖Q^{1/2} y‖² = ‖Δr‖²_W`` exactly). It is solved by
-:class:`optimistix.GaussNewton` with a QR solve of the materialised Jacobian (lineax), the three
-coordinates vmapped. Gauss–Newton rather than Levenberg–Marquardt: the problem is linear and, for
-λ > 0, has full column rank, so the undamped Gauss–Newton step is the exact minimiser (the first
-step lands on it; the following ones only confirm convergence); LM's damping would only shorten
-that step. QR on the Jacobian (not the normal equations) keeps the condition number at
-cond(Jacobian), not its square, which matters because ``w`` and λ differ by many orders. The
-representation and vertices are then rebuilt with the library solves, and every residual reported
-is measured on those final vertices.
+unknowns, independent of the mesh size (``‖Q^{1/2} y‖² = ‖Δr‖²_W`` exactly). Q becomes nearly
+singular when constrained vertices come close (anchors 2e-4 apart can make cond(Q) ~1e9), so the
+problem is posed in Q's eigenbasis, ``u = Σ^{1/2} Uᵀ y``, where it is a ridge regression whose
+conditioning λ bounds. It is linear, so Gauss–Newton's first step (a Householder QR solve of the
+materialised Jacobian, not the normal equations: cond(Jacobian), not its square) is the minimiser;
+further steps refine it with the same factorisation while they still lower the objective
+(relative decrease above ``GN_TOLERANCE``, at most ``GN_MAX_STEPS``). The stopping rule is on the
+objective, not on the change of the unknowns, which for an ill-conditioned problem stays at
+cond·eps however long one iterates. The representation and vertices are then rebuilt with the library solves,
+and every residual reported is measured on those final vertices.
 
 **Baseline** (``solver="adam"``): optax Adam on the full ``(r, t)`` for ``adam_steps`` steps (the
 paper's 300), the same energy, gradients through the Poisson solve's custom VJP.
@@ -57,10 +58,8 @@ from typing import Literal
 
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
 import optax
-import optimistix as optx
 
 from .._types import Array, Float, Int
 from ..geometry import (
@@ -74,14 +73,20 @@ from ..geometry import (
 )
 
 REPRESENTATIONS = ("laplacian", "jacobian")
-SOLVERS = ("optimistix", "adam")
+SOLVERS = ("gauss_newton", "adam")
 
-# Gauss–Newton termination (relative / absolute change of the reduced unknowns), by precision.
+# Gauss–Newton termination, by precision: stop once a step lowers no coordinate's objective by
+# more than this fraction.
 GN_TOLERANCE = {jnp.dtype("float64"): 1e-10, jnp.dtype("float32"): 1e-5}
 GN_MAX_STEPS = 16
 # Accuracy targets of the drag acceptance test (normalised units: the mesh fits in [-1, 1]³).
 HANDLE_TOLERANCE = 1e-3
 ANCHOR_TOLERANCE = 1e-4
+
+
+class DragError(RuntimeError):
+    """A drag whose solve failed: non-finite values (e.g. targets so far away that the float type
+    overflows) or a reduced solve that did not settle in ``GN_MAX_STEPS`` steps."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,7 +95,8 @@ class DragConfig:
 
     Attributes:
       representation: ``"laplacian"`` (δ, V×3) or ``"jacobian"`` (J, F×3×3).
-      solver: ``"optimistix"`` (Gauss–Newton on the exact reduced problem) or ``"adam"`` (baseline).
+      solver: ``"gauss_newton"`` (Gauss–Newton, i.e. a QR least-squares solve with refinement, on the
+        exact reduced problem) or ``"adam"`` (baseline).
       handle_weight: w_h, weight of the handle residuals (normalised units).
       anchor_weight: w_a, weight of the anchor residuals.
       regularization: λ, weight of ``‖r − r0‖²_W``; small values approach hard constraints.
@@ -100,7 +106,7 @@ class DragConfig:
     """
 
     representation: Literal["laplacian", "jacobian"] = "laplacian"
-    solver: Literal["optimistix", "adam"] = "optimistix"
+    solver: Literal["gauss_newton", "adam"] = "gauss_newton"
     handle_weight: float = 1.0
     anchor_weight: float = 10.0
     regularization: float = 1e-6
@@ -154,8 +160,8 @@ class DragResult:
       translation: (C, 3) translation of each connected component.
       handle_residuals: (H, 3) ``φ_h − c_h``; anchor_residuals: (A, 3) ``φ_a − x_a``.
       energy: () the energy E at the result.
-      history: (steps, 2) max handle / anchor error after each Adam step; (0, 2) for optimistix.
-      kind: ``"laplacian"`` or ``"jacobian"``; solver: ``"optimistix"`` or ``"adam"``.
+      history: (steps, 2) max handle / anchor error after each Adam step; (0, 2) for gauss_newton.
+      kind: ``"laplacian"`` or ``"jacobian"``; solver: ``"gauss_newton"`` or ``"adam"``.
       iterations: solver steps taken. wall_time: seconds of the numerical work (compilation included
         on the first call with a given system and shapes).
     """
@@ -231,7 +237,7 @@ def _energy(system, con, r0, r, t_full, kind) -> Float[Array, ""]:
     return jnp.sum(res**2) + con.regularization * _regulariser(system, con, r - r0, kind)
 
 
-# --- optimistix: the exact reduced problem --------------------------------------------------------
+# --- Gauss–Newton: the exact reduced problem --------------------------------------------------------
 
 
 def _apply_columns(fn, X: Float[Array, "V k"]) -> Float[Array, "..."]:
@@ -282,30 +288,60 @@ def _gauss_newton(
 ):
     """min over y (k, 3), t (C', 3) of ‖w ⊙ (Q y + T t − d)‖² + λ ‖Q^{1/2} y‖², per coordinate.
 
+    Solved in the eigenbasis of Q = U Σ Uᵀ: with u = Σ^{1/2} Uᵀ y the problem is the ridge regression
+    ``‖w ⊙ (U Σ^{1/2} u + T t − d)‖² + λ ‖u‖²``, whose Jacobian ``[[w ⊙ U Σ^{1/2}, w ⊙ T], [√λ I, 0]]``
+    has its condition number bounded through λ, where the one in y grows like cond(Q) as
+    constrained vertices come close (Q nearly singular). Eigen-directions with σ below
+    ``k · eps · σ_max`` are Q's numerical null space: they move no vertex and keep u = 0.
+
+    The residual is affine, so the first Gauss–Newton step from 0 (a QR least-squares solve) is the
+    minimiser up to rounding; further steps, with the same factorisation, refine it while they
+    lower the objective of some coordinate by more than ``GN_TOLERANCE`` relative (and more than
+    eps times its value at 0), at most ``GN_MAX_STEPS`` steps in all.
+
+    Returns:
+      y (k, 3), t (C', 3), the steps taken, and whether the objective settled with every value finite.
+
     Shapes depend on k and C' only, so one compilation serves every mesh with as many constraints.
     """
     dtype = Q.dtype
     k = Q.shape[0]
-    evals, evecs = jnp.linalg.eigh(Q)
-    R = (evecs * jnp.sqrt(jnp.clip(evals, 0.0))) @ evecs.T  # Q^{1/2}: ‖R y‖² = yᵀ Q y
+    sigma, U = jnp.linalg.eigh(Q)
+    kept = sigma > k * jnp.finfo(dtype).eps * jnp.max(sigma)
+    root = jnp.sqrt(jnp.where(kept, sigma, 1.0))
     T = jax.nn.one_hot(slot, n_slots, dtype=dtype)  # (k, C')
-    sqrt_lam = jnp.sqrt(lam)
-
-    def residuals(params, d_c):
-        y, t = params
-        return w * (Q @ y + T @ t - d_c), sqrt_lam * (R @ y)
-
+    A = jnp.block(
+        [
+            [w[:, None] * U * jnp.where(kept, root, 0.0), w[:, None] * T],
+            [jnp.sqrt(lam) * jnp.eye(k, dtype=dtype), jnp.zeros((k, n_slots), dtype)],
+        ]
+    )  # (2k, k + C'): full column rank (the √λ block, and T's one-hot columns)
+    B = jnp.concatenate([w[:, None] * d, jnp.zeros((k, 3), dtype)])  # (2k, 3), one column per coordinate
+    q, r = jnp.linalg.qr(A)
+    solve = lambda rhs: jax.scipy.linalg.solve_triangular(r, q.T @ rhs)
+    objective = lambda z: jnp.sum((A @ z - B) ** 2, axis=0)  # (3,)
     tol = GN_TOLERANCE[jnp.dtype(dtype)]
-    solver = optx.GaussNewton(rtol=tol, atol=tol, linear_solver=lx.QR())
+    # Below eps times the objective at z = 0 a decrease is rounding (an exactly solvable drag, e.g.
+    # a pure translation, ends there).
+    floor = jnp.finfo(dtype).eps * jnp.sum(B**2, axis=0)
 
-    def solve_coordinate(d_c: Float[Array, "k"]):
-        """One coordinate's (2k) × (k + C') problem; x, y and z share Q and are vmapped."""
-        y0 = (jnp.zeros((k,), dtype), jnp.zeros((n_slots,), dtype))
-        sol = optx.least_squares(residuals, solver, y0, d_c, max_steps=GN_MAX_STEPS, throw=False)
-        return sol.value, sol.stats["num_steps"], sol.result == optx.RESULTS.successful
+    def refine(state):
+        z, f, steps, _ = state
+        z_new = z + solve(B - A @ z)
+        f_new = objective(z_new)
+        settled = jnp.all(f - f_new <= tol * f + floor)  # no coordinate still improves noticeably
+        better = f_new < f
+        return jnp.where(better, z_new, z), jnp.where(better, f_new, f), steps + 1, settled
 
-    (y, t), steps, ok = jax.vmap(solve_coordinate, in_axes=1, out_axes=((1, 1), 0, 0))(d)
-    return y, t, jnp.max(steps), jnp.all(ok)
+    def going(state):
+        z, f, steps, settled = state
+        return ~settled & (steps < GN_MAX_STEPS) & jnp.all(jnp.isfinite(f))
+
+    z0 = solve(B)
+    z, f, steps, settled = jax.lax.while_loop(going, refine, (z0, objective(z0), jnp.int32(1), jnp.bool_(False)))
+    ok = settled & jnp.all(jnp.isfinite(f)) & jnp.all(jnp.isfinite(z))
+    y = (U * jnp.where(kept, 1.0 / root, 0.0)) @ z[:k]  # y = U Σ^{-1/2} u
+    return y, z[k:], steps, ok
 
 
 @partial(jax.jit, static_argnames=("kind",))
@@ -316,7 +352,7 @@ def _assemble(system: PoissonSystem, con: _Constraints, X, r0, y, t, kind: str):
     return r, t_full
 
 
-def _solve_optimistix(system: PoissonSystem, con: _Constraints, V0: Float[Array, "V 3"], kind: str):
+def _solve_gauss_newton(system: PoissonSystem, con: _Constraints, V0: Float[Array, "V 3"], kind: str):
     """Gauss–Newton on the reduced problem; returns r, translations, steps and success."""
     X, Q, d, r0 = _reduced_problem(system, con, V0, kind)
     n_slots = con.slot_component.shape[0]
@@ -413,6 +449,23 @@ def _constraints(mesh: Mesh, system: PoissonSystem, handles, targets, anchors, c
     )
 
 
+def _check_result(cfg: DragConfig, con: _Constraints, V0, values, settled: bool) -> None:
+    """Raise a :class:`DragError` if any of ``values`` is non-finite or the reduced solve did not settle."""
+    what = f"{cfg.representation} drag ({cfg.solver})"
+    if not all(bool(jnp.all(jnp.isfinite(v))) for v in values):
+        h = con.n_handles
+        reach = float(np.max(np.abs(np.asarray(con.target[:h]) - np.asarray(V0)[np.asarray(con.index[:h])])))
+        raise DragError(
+            f"{what} produced non-finite values: handle displacements up to {reach:.3g} normalised units "
+            f"(the mesh spans [-1, 1]) overflow {jnp.dtype(V0.dtype).name}"
+        )
+    if not settled:
+        raise DragError(
+            f"{what}: the reduced least-squares solve did not settle in {GN_MAX_STEPS} Gauss–Newton steps "
+            f"(its objective still fell by more than {GN_TOLERANCE[jnp.dtype(V0.dtype)]:g} relative per step)"
+        )
+
+
 def drag(
     mesh: Mesh,
     handles: Int[np.ndarray, "H"],
@@ -449,6 +502,8 @@ def drag(
       ValueError: empty handles; an index outside the mesh or repeated; a vertex both handle and
         anchor; targets of the wrong shape or non-finite; a system built for another mesh; bad options.
       TypeError: an unknown option.
+      DragError: the solve produced non-finite values (targets too far for the float type) or the
+        reduced solve did not settle.
     """
     cfg = dataclasses.replace(config or DragConfig(), **options)
     V0 = jnp.asarray(np.asarray(mesh.vertices, np.float64))
@@ -462,10 +517,10 @@ def drag(
     con = _constraints(mesh, system, handles, targets, anchors, cfg, V0.dtype)
 
     start = time.perf_counter()
-    if cfg.solver == "optimistix":
-        r, t_full, steps, ok = _solve_optimistix(system, con, V0, cfg.representation)
-        if not bool(ok):
-            raise RuntimeError(f"optimistix Gauss–Newton did not converge in {GN_MAX_STEPS} steps (non-finite inputs?)")
+    settled = True
+    if cfg.solver == "gauss_newton":
+        r, t_full, steps, ok = _solve_gauss_newton(system, con, V0, cfg.representation)
+        settled = bool(ok)
         history = jnp.zeros((0, 2), V0.dtype)
         iterations = int(steps)
     else:
@@ -475,6 +530,7 @@ def drag(
     phi, res, energy = _finish(system, con, V0, r, t_full, cfg.representation)
     jax.block_until_ready((phi, res, energy, history))
     wall = time.perf_counter() - start
+    _check_result(cfg, con, V0, (phi, res, energy, r, t_full), settled)
     h = con.n_handles
     return DragResult(
         vertices=phi,
