@@ -191,6 +191,26 @@ def test_training_poses_bias():
     assert any(set(world.TRAINING_POSES[s]) == set(world.POSES) for s in world.SPECIES)
 
 
+def test_a_dataset_may_change_the_prior_splits_bias():
+    from posealign_jax.priors._datasets import DatasetsConfig, dataset_config
+    from posealign_jax.priors.data import dataset_items
+
+    config = DatasetsConfig(which=("prior_white",), prior_seeds=2, prior_standing_only=("giraffe",))
+    items = dataset_items(dataset_config("prior_white", config))
+    pairs = {(it.species, it.pose) for it in items}
+    assert pairs == {(s, p) for s in world.SPECIES for p in world.POSES} - {("giraffe", "sitting"), ("giraffe", "lying")}
+    assert len(items) == 2 * len(pairs)
+    # the default keeps the world's bias; unbiased splits ignore the option
+    assert {(it.species, it.pose) for it in dataset_items(dataset_config("prior_white", DatasetsConfig(prior_seeds=2)))} == \
+        {(s, p) for s in world.SPECIES for p in world.TRAINING_POSES[s]}
+    held = dataset_config("held_out_white", DatasetsConfig(held_out_seeds=1, prior_standing_only=("giraffe",)))
+    assert {(it.species, it.pose) for it in dataset_items(held)} == set(ALL)
+    with pytest.raises(ValueError, match="unknown species|zebra"):
+        DatasetsConfig(prior_standing_only=("zebra",))
+    with pytest.raises(ValueError, match="training_poses must give every species"):
+        dataclasses.replace(world.PRIOR_TRAIN, training_poses=(("giraffe", ("standing",)),))
+
+
 @pytest.mark.parametrize("species", world.SPECIES)
 def test_captions_name_the_species_and_parse_back(species):
     caps = world.captions_for(species)

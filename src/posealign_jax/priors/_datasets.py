@@ -30,6 +30,8 @@ class DatasetsConfig:
       prior_seeds, evaluator_seeds, clip_seeds, held_out_seeds: first seeds of each split used (None: all of them).
       resolution, views: image side and views per creature.
       items_per_shard: creatures per shard (a shard is the unit an interrupted run resumes from).
+      prior_standing_only: the species the prior split shows only standing (the others in every pose); None: the
+        world's bias (:data:`world.TRAINING_POSES`). Recorded in the dataset's manifest with the split.
     """
 
     which: tuple[str, ...] = tuple(DATASETS)
@@ -40,16 +42,24 @@ class DatasetsConfig:
     resolution: int = 32
     views: int = 8
     items_per_shard: int = 16
+    prior_standing_only: tuple[str, ...] | None = None
 
     def __post_init__(self):
         bad = [w for w in self.which if w not in DATASETS]
         if bad:
             raise ValueError(f"DatasetsConfig.which: unknown dataset(s) {bad}; known: {', '.join(DATASETS)}")
+        if self.prior_standing_only is not None:
+            for sp in self.prior_standing_only:
+                world.species_name(sp)  # raises for an unknown species
 
 
 def dataset_config(name: str, config: DatasetsConfig) -> DatasetConfig:
     """The :class:`~posealign_jax.priors.data.DatasetConfig` of dataset ``name`` under ``config``."""
     split, background, data_seed = DATASETS[name]
+    if split.biased and config.prior_standing_only is not None:
+        only = set(config.prior_standing_only)
+        split = dataclasses.replace(split, training_poses=tuple(
+            (sp, ("standing",) if sp in only else world.POSES) for sp in world.SPECIES))
     n = {world.PRIOR_TRAIN.name: config.prior_seeds, world.EVALUATOR_TRAIN.name: config.evaluator_seeds,
          world.CLIP_TRAIN.name: config.clip_seeds, world.HELD_OUT.name: config.held_out_seeds}[split.name]
     return DatasetConfig(

@@ -217,17 +217,25 @@ class DatasetSplit:
     Attributes:
       name: the split's name.
       seed_start, seed_stop: the individuals (seeds) of the split, per species.
-      biased: True: each species only in its :data:`TRAINING_POSES`; False: every pose.
+      biased: True: each species only in its training poses; False: every pose.
+      training_poses: the poses of a biased split as ``((species, poses), ...)`` for every species; None:
+        :data:`TRAINING_POSES`. (A dataset may change the bias; the bundle's MANIFEST records what its prior saw.)
     """
 
     name: str
     seed_start: int
     seed_stop: int
     biased: bool
+    training_poses: tuple[tuple[str, tuple[str, ...]], ...] | None = None
 
     def __post_init__(self):
         if not 0 <= self.seed_start < self.seed_stop:
             raise ValueError(f"split {self.name!r}: need 0 <= seed_start < seed_stop, got [{self.seed_start}, {self.seed_stop})")
+        if self.training_poses is not None:
+            poses = dict(self.training_poses)
+            if sorted(poses) != sorted(SPECIES) or any(not p or not set(p) <= set(POSES) for p in poses.values()):
+                raise ValueError(f"split {self.name!r}: training_poses must give every species of {SPECIES} a non-empty "
+                                 f"subset of {POSES}, got {self.training_poses!r}")
 
     @property
     def seeds(self) -> range:
@@ -235,7 +243,10 @@ class DatasetSplit:
 
     def poses_of(self, species: str) -> tuple[str, ...]:
         """The poses ``species`` appears in within this split."""
-        return TRAINING_POSES[_check_species(species)] if self.biased else POSES
+        if not self.biased:
+            return POSES
+        table = TRAINING_POSES if self.training_poses is None else dict(self.training_poses)
+        return tuple(table[_check_species(species)])
 
 
 # The tiny IF — the generative prior whose pose bias attention sharing must overcome — trains on
