@@ -23,17 +23,19 @@ from pathlib import Path
 
 from posealign_jax import evaluate
 
-KEYS = ("stage2.steps", "stage2.guidance_scale", "stage2.t_range", "stage2.reference_ratio", "stage2.sharing.log_bias",
-        "stage2.learning_rate", "stage2.regularizer_weight", "stage2.views", "preset")
+KEYS = ("mesh", "stage2.steps", "stage2.guidance_scale", "stage2.t_range", "stage2.reference_ratio", "stage2.sharing.log_bias",
+        "stage2.learning_rate", "stage2.regularizer_weight", "stage2.rotation_weight", "stage2.views", "preset")
 
 
 def settings(folder: Path) -> dict:
     doc = json.loads((folder / "config.json").read_text())
     rc = doc["settings"]["run_config"]
     s2 = rc["stage2"]
-    return {"stage2.steps": s2["steps"], "stage2.guidance_scale": s2["guidance_scale"], "stage2.t_range": tuple(s2["t_range"]),
+    mesh = doc.get("mesh") or {}
+    return {"mesh": Path(str(mesh.get("path") or mesh.get("source") or "default")).name, "stage2.steps": s2["steps"], "stage2.guidance_scale": s2["guidance_scale"], "stage2.t_range": tuple(s2["t_range"]),
             "stage2.reference_ratio": s2["reference_ratio"], "stage2.sharing.log_bias": s2["sharing"]["log_bias"],
             "stage2.learning_rate": s2["learning_rate"], "stage2.regularizer_weight": s2["regularizer_weight"],
+            "stage2.rotation_weight": s2.get("rotation_weight", 0.0),
             "stage2.views": s2["views"], "preset": doc["settings"].get("preset"), "seed": rc["seed"]}
 
 

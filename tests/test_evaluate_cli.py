@@ -5,6 +5,7 @@ LPIPS from a weights file (zero for an identical mesh, positive for a moved one)
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -103,6 +104,39 @@ def test_evaluate_bad_input_is_one_line_and_exit_2(files, tmp_path, capsys):
         assert evaluate.main(argv) == 2, argv
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and err.startswith("evaluate: error:") and expected in err, (argv, err)
+
+
+def test_evaluate_an_unwritable_json_is_refused_before_any_work(files, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(evaluate, "compute_metrics", lambda *a, **k: pytest.fail("metrics computed before --json was checked"))
+    plain = tmp_path / "plain.txt"
+    plain.write_text("mine")
+    (tmp_path / "folder").mkdir()
+    base = ["--source", str(files["mesh"]), "--mesh", str(files["mesh"]), "--prompt", "a pig", "--clip", "none", "--evaluator", "none"]
+    for target in (Path("/proc/x/e.json"), plain / "e.json", plain / "sub" / "e.json", tmp_path / "folder"):
+        assert evaluate.main([*base, "--json", str(target), "--overwrite"]) == 2, target
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and err.startswith("evaluate: error:") and f"--json {target}" in err, err
+    assert plain.read_text() == "mine" and sorted(p.name for p in tmp_path.iterdir()) == ["folder", "plain.txt"]
+    assert not any((tmp_path / "folder").iterdir())
+    # folders missing above a writable --json are created; on a later error the empty ones are removed again
+    deep = tmp_path / "new" / "deeper" / "e.json"
+    assert evaluate.main(["--source", str(tmp_path / "nope.obj"), "--mesh", str(files["mesh"]), "--prompt", "a pig",
+                          "--json", str(deep)]) == 2
+    assert "file not found" in capsys.readouterr().err and not (tmp_path / "new").exists()
+
+
+def test_evaluate_notes_a_prompt_outside_the_tiny_world(files, tmp_path, capsys):
+    """run refuses "a cat" with the tiny priors; evaluate measures its other metrics and says why species/pose are not."""
+    mesh = str(files["mesh"])
+    argv = ["--source", mesh, "--mesh", mesh, "--prompt", "a cat", "--mesh", mesh, "--prompt", "a pig", "--clip", "none",
+            "--evaluator", str(files["bundle"]), "--evaluator-views", "2", "--json", str(tmp_path / "e.json")]
+    assert evaluate.main(argv) == 0
+    out = capsys.readouterr().out
+    notes = [line for line in out.splitlines() if line.startswith("note: species and pose not measured")]
+    assert len(notes) == 1 and "prompt 1" in notes[0] and "'a cat'" in notes[0] and "giraffe" in notes[0], out
+    cat, pig = json.loads((tmp_path / "e.json").read_text())["results"]
+    assert cat["species"] is None and cat.get("species_accuracy") is None and np.isfinite(cat["volume_ratio"])
+    assert pig["species"] == "pig" and pig["species_accuracy"] is not None
 
 
 def _random_lpips_weights(path, *, seed: int = 0):

@@ -240,6 +240,20 @@ def test_three_prompts_in_one_vmap_equal_three_single_runs(world, stage):
     world["results"][f"s{stage}_single0"] = singles[0]
 
 
+def test_another_guidance_scale_reuses_the_compiled_step_and_changes_the_result(world):
+    """The CFG scale is traced: a second scale compiles nothing, and it is the scale that was asked for."""
+    init = _stage1_all(world).vertices[:1]
+    run = lambda cfg: pl.run_stage(world["mesh"], world["priors"], world["emb"].take([0]), config=cfg,  # noqa: E731
+                                   key=world["keys"][:1], init_vertices=init, system=world["system"])
+    a = run(dataclasses.replace(world["s2"], guidance_scale=3.0))
+    before = _step._cache_size()
+    b = run(dataclasses.replace(world["s2"], guidance_scale=30.0))
+    assert _step._cache_size() == before
+    again = run(dataclasses.replace(world["s2"], guidance_scale=3.0))
+    np.testing.assert_array_equal(again.vertices, a.vertices)  # the same scale, the same result
+    assert np.abs(b.vertices - a.vertices).max() > 0  # a different scale acts
+
+
 # --- non-finite values --------------------------------------------------------------------------------------------
 
 

@@ -8,7 +8,12 @@ The priors are a random-weights tiny bundle at 16² whose MANIFEST recommends 2 
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import socket
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -293,6 +298,99 @@ def test_non_finite_values_stop_that_prompt_keep_its_last_good_mesh_and_exit_2(f
     assert np.abs(corners(out / "a_pig" / "mesh.obj") - src).max() <= ZERO_STEP_RTOL * np.ptp(src.reshape(-1, 3), axis=0).max()
     assert np.abs(corners(out / "a_giraffe" / "mesh.obj") - src).max() > 0
     assert json.loads((out / "config.json").read_text())["status"] == "failed"
+
+
+ZERO_STEPS = ("--stage1-steps", "0", "--stage2-steps", "0")
+
+
+def test_an_out_in_use_by_another_run_is_refused_and_a_stale_lock_taken_over(files, capsys):
+    """Two runs into one OUT: the second is refused while the first holds OUT/.lock (here: this process)."""
+    out = files["root"] / "locked"
+    out.mkdir()
+    lock = out / ".lock"
+    held = f"{os.getpid()} {socket.gethostname()}"
+    lock.write_text(held)
+    for extra in ((), ("--overwrite",), ("--resume",)):
+        assert main(args_for(files["bundle"], files["mesh"], out, *ZERO_STEPS, *extra)) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert "in use by another run" in line and f"pid {os.getpid()}" in line, line
+        assert [p.name for p in out.iterdir()] == [".lock"] and lock.read_text() == held  # nothing written, lock kept
+    # the lock of a process that has ended is stale: the run takes it over and releases it at the end
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    lock.write_text(f"{dead.pid} {socket.gethostname()}")
+    assert main(args_for(files["bundle"], files["mesh"], out, *ZERO_STEPS)) == 0
+    assert not lock.exists() and json.loads((out / "config.json").read_text())["status"] == "done"
+
+
+def test_an_out_that_cannot_be_created_is_refused_before_any_model_loads(files, tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(run, "load_models", lambda *a, **k: pytest.fail("models loaded before --out was checked"))
+    plain = tmp_path / "plain.txt"
+    plain.write_text("mine")
+    for out in (Path("/proc/x"), plain / "sub", plain / "sub" / "deeper", plain):
+        assert main(args_for(files["bundle"], files["mesh"], out)) == 2
+        line = one_error_line(capsys.readouterr().err)
+        assert f"--out {out}" in line, line
+    assert plain.read_text() == "mine" and sorted(p.name for p in tmp_path.iterdir()) == ["plain.txt"]
+
+
+def test_a_corrupt_checkpoint_is_refused_on_resume(stage1_run, files, capsys):
+    out = files["root"] / "corrupt_checkpoint"
+    shutil.copytree(stage1_run, out)
+    ckpt = out / "checkpoints" / "stage1.npz"
+    data = ckpt.read_bytes()
+    ckpt.write_bytes(data[: len(data) // 2])  # truncated, as by a full disk or a killed copy
+    assert main(args_for(files["bundle"], files["mesh"], out, *STAGE1_ONLY, "--resume")) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert str(ckpt) in line and "not a readable checkpoint" in line and "--overwrite" in line, line
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["status"] == "failed" and str(ckpt) in cfg["error"]
+
+
+def test_a_prompt_longer_than_the_text_encoders_context_is_refused(files, capsys):
+    """The species check passes ("pig" is named), but past 32 T5 / 24 CLIP tokens the encoders never see it."""
+    from posealign_jax.priors._vocab import build_clip_tokenizer, build_t5_tokenizer
+
+    long = "a " + "very " * 40 + "big pig"
+    t5_tokens = len(build_t5_tokenizer(max_length=32)._sp.EncodeAsIds(long + ", a 3d rendering")) + 1  # + </s>
+    clip = build_clip_tokenizer(max_length=24)._backend
+    clip.no_truncation()
+    clip.no_padding()
+    clip_tokens = len(clip.encode(long).ids)  # with bos and eos
+    out = files["root"] / "long_prompt"
+    assert main(args_for(files["bundle"], files["mesh"], out, "--prompt", long)) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "prompt 3" in line and "too long" in line, line
+    assert f"{t5_tokens} tokens with the suffix ', a 3d rendering' for the diffusion model's T5 text encoder, which reads at most 32" in line
+    assert f"{clip_tokens} tokens for the CLIP text encoder, which reads at most 24" in line
+    assert not out.exists()
+    # a prompt that fits both passes this check (here: up to the zero-step run's end)
+    assert main(args_for(files["bundle"], files["mesh"], out, "--prompt", "a very big pig", *ZERO_STEPS)) == 0
+
+
+def test_a_run_that_ends_early_is_marked_and_overwrite_accepts_it(files, monkeypatch):
+    out = files["root"] / "ended_early"
+    real = run.compute_metrics
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(run, "compute_metrics", interrupt)
+    assert main(args_for(files["bundle"], files["mesh"], out, *ZERO_STEPS)) == run.INTERRUPTED
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["status"] == "interrupted" and not (out / ".lock").exists()
+
+    def boom(*a, **k):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(run, "compute_metrics", boom)
+    with pytest.raises(RuntimeError, match="boom"):
+        main(args_for(files["bundle"], files["mesh"], out, *ZERO_STEPS, "--overwrite"))
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["status"] == "failed" and cfg["error"] == "RuntimeError: boom" and not (out / ".lock").exists()
+    monkeypatch.setattr(run, "compute_metrics", real)
+    assert main(args_for(files["bundle"], files["mesh"], out, *ZERO_STEPS, "--overwrite")) == 0
+    assert json.loads((out / "config.json").read_text())["status"] == "done"
 
 
 @pytest.mark.slow

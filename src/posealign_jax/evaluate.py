@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import warnings
 from collections.abc import Sequence
@@ -513,10 +514,41 @@ def _shipped_tiny_exists() -> bool:
     return (_bundle.SHIPPED / "tiny" / _bundle.MANIFEST).is_file()
 
 
+def _prepare_output(path: Path, what: str) -> list[Path]:
+    """Make sure a file can be written at ``path`` before any work: create its missing folders and write (then
+    remove) a probe file beside it; returns the folders created, deepest first (UsageError when it cannot)."""
+    import tempfile
+
+    if path.is_dir():
+        raise UsageError(f"{what} {path} is a folder; give a file name")
+    missing, p = [], path.parent
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    if not p.is_dir():
+        raise UsageError(f"{what} {path} cannot be written: {p} is a file, not a folder")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".probe")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as err:
+        _remove_empty(missing)
+        raise UsageError(f"{what} {path} cannot be written ({err.strerror or err})") from None
+    return missing
+
+
+def _remove_empty(folders: Sequence[Path]) -> None:
+    """Remove ``folders`` (deepest first) while they are empty."""
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:
+            break
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Load the meshes and models, compute the metrics; returns the JSON document (UsageError on bad input)."""
-    from .geometry import MeshError, load_mesh
-
     source_path, mesh_paths, prompts, up, clip_spec, ev_spec = _inputs(args)
     for i, p in enumerate(prompts):
         if not str(p).strip():
@@ -525,6 +557,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise UsageError("--views, --evaluator-views and --lpips-views must be non-negative")
     if args.json is not None and args.json.exists() and not args.overwrite:
         raise UsageError(f"--json {args.json} already exists; pass --overwrite to replace it")
+    created = [] if args.json is None else _prepare_output(args.json, "--json")
+    try:
+        return _run(args, source_path, mesh_paths, prompts, up, clip_spec, ev_spec)
+    except BaseException:
+        _remove_empty(created)  # the folders made for --json, when nothing was written into them
+        raise
+
+
+def _run(args, source_path, mesh_paths, prompts, up, clip_spec, ev_spec) -> dict[str, Any]:
+    from .geometry import MeshError, load_mesh
+
     try:
         source = load_mesh(source_path, up=up)
         deformed = [load_deformed(m, source) for m in mesh_paths]
@@ -566,6 +609,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     results = compute_metrics(np.asarray(source.vertices), deformed, np.asarray(source.faces), prompts, clip=clip,
                               evaluator=evaluator, clip_views=args.views, evaluator_views=args.evaluator_views, seed=args.seed,
                               lpips=lpips, lpips_views=args.lpips_views, lpips_size=args.lpips_size)
+    if evaluator is not None:
+        # the evaluator judges only the tiny world's species: say so for prompts outside it (run would refuse them)
+        from .priors import world
+
+        for i, p in enumerate(prompts):
+            try:
+                world.parse_species(p)
+            except ValueError as err:
+                notes.append(f"species and pose not measured for prompt {i + 1}: {err}")
     for r, m in zip(results, mesh_paths):
         r["mesh"] = str(m)
     doc = {

@@ -27,7 +27,10 @@ tiny priors are used, then the flags. Output folder::
                       config.json    the prompt, its index and keys, and the resolved settings
 
 An existing non-empty OUT is never reused silently: ``--resume`` continues a run of the same settings,
-``--overwrite`` replaces a folder this tool wrote, anything else is refused. Exit status: 0 when done; 2 for bad
+``--overwrite`` replaces a folder this tool wrote, anything else is refused. A run holds OUT/.lock while it runs; a
+second run into the same OUT is refused (naming the first one's pid), a lock left by a dead process is taken over.
+config.json's ``status`` is ``running``, then ``done``, ``failed`` (a non-finite stop or an error), ``stopped``
+(``--stop-after``) or ``interrupted`` (Ctrl-C). Exit status: 0 when done; 2 for bad
 input (one line on stderr) or when a prompt stopped on a non-finite value (its last good mesh is written).
 """
 
@@ -37,9 +40,11 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import os
 import platform
 import re
 import shutil
+import socket
 import sys
 import time
 from collections.abc import Sequence
@@ -56,6 +61,8 @@ DEFAULT_PROMPTS = ("a giraffe", "a horse", "a pig")
 DEFAULT_SPECIES, DEFAULT_POSE, DEFAULT_FACES = "teddy_bear", "sitting", 2500
 DEFAULT_OUT = Path("runs") / "default"
 CONFIG, SOURCE, CHECKPOINTS = "config.json", "source.obj", "checkpoints"
+#: OUT/LOCK: created with O_CREAT | O_EXCL for the run's lifetime (holding "PID HOST"), so two runs never share an OUT.
+LOCK = ".lock"
 RECOMMENDED_KEYS = ("resolution", "stage1_steps", "stage1_views", "stage2_steps", "stage2_views", "guidance_scale",
                     "t_range", "reference_ratio", "sharing_log_bias", "stage2_learning_rate", "regularizer_weight",
                     "rotation_weight")
@@ -254,13 +261,97 @@ def _read_marker(out: Path) -> dict[str, Any] | None:
     return cfg if isinstance(cfg, dict) and cfg.get("tool") == TOOL else None
 
 
+@dataclasses.dataclass
+class Claim:
+    """This run's hold on OUT: its lock file, what it holds, and the folders the claim created (deepest first)."""
+
+    lock: Path
+    owner: str
+    created: list[Path]
+
+    def release(self) -> None:
+        """Remove the lock (if it is still ours), then the created folders that are still empty."""
+        try:
+            if self.lock.read_text(encoding="utf-8") == self.owner:
+                self.lock.unlink()
+        except OSError:
+            pass
+        for folder in self.created:
+            try:
+                folder.rmdir()
+            except OSError:
+                break  # not empty: the run wrote into it
+
+
+def _lock_holder(lock: Path) -> tuple[int | None, str | None, bool]:
+    """(pid, host, alive) of an existing lock file; unreadable or half-written locks count as alive."""
+    try:
+        pid_text, host = lock.read_text(encoding="utf-8").split()
+        pid = int(pid_text)
+    except (OSError, ValueError):
+        return None, None, True
+    if host != socket.gethostname() or pid == os.getpid():
+        return pid, host, True  # another machine's process cannot be checked; this process is alive
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return pid, host, False
+    except OSError:  # e.g. PermissionError: it exists under another user
+        pass
+    return pid, host, True
+
+
+def claim_out(out: Path) -> Claim:
+    """Create ``out`` (and missing parents) and claim it with OUT/.lock; UsageError if it cannot be created or written,
+    or if another live run holds it. Done before any model loads, so a bad --out fails at once."""
+    missing, p = [], out
+    while not p.exists() and p != p.parent:
+        missing.append(p)
+        p = p.parent
+    if not p.is_dir():
+        where = "exists and is not a folder" if p == out else f"cannot be created: {p} is a file, not a folder"
+        raise UsageError(f"--out {out} {where}")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise UsageError(f"--out {out} cannot be created ({err.strerror or err})") from None
+    claim = Claim(lock=out / LOCK, owner=f"{os.getpid()} {socket.gethostname()}", created=missing)
+    for _ in range(2):
+        try:
+            fd = os.open(claim.lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            pid, host, alive = _lock_holder(claim.lock)
+            if alive:
+                where = "" if host in (None, socket.gethostname()) else f" on {host}"
+                who = "another run" if pid is None else f"another run (pid {pid}{where})"
+                raise UsageError(f"--out {out} is in use by {who}: wait for it to end or choose another --out "
+                                 f"(if that run is gone, remove {claim.lock})") from None
+            try:  # a stale lock of a dead process: take it over
+                claim.lock.unlink()
+            except FileNotFoundError:
+                pass
+            continue
+        except OSError as err:
+            claim.release()
+            raise UsageError(f"--out {out} cannot be written ({err.strerror or err})") from None
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(claim.owner)
+        except BaseException:  # e.g. Ctrl-C here: leave no half-written lock that would look held
+            claim.lock.unlink(missing_ok=True)
+            claim.release()
+            raise
+        return claim
+    raise UsageError(f"--out {out} is in use by another run (its lock {claim.lock} keeps coming back)")
+
+
 def inspect_out(out: Path, *, overwrite: bool, resume: bool) -> tuple[str, dict[str, Any] | None]:
     """What to do with ``out``: ``"new"``, ``"resume"`` or ``"replace"`` (and its previous config); UsageError otherwise."""
     if overwrite and resume:
         raise UsageError("--overwrite and --resume contradict each other: give one of them")
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a folder")
-    if not out.exists() or not any(out.iterdir()):
+    if not out.exists() or not any(p.name != LOCK for p in out.iterdir()):  # our own lock is no content
         return "new", None
     previous = _read_marker(out)
     if resume:
@@ -271,7 +362,7 @@ def inspect_out(out: Path, *, overwrite: bool, resume: bool) -> tuple[str, dict[
         if previous is None:
             raise UsageError(f"--overwrite: {out} was not created by {TOOL} (no {CONFIG} with its marker); refusing to "
                              "replace it: remove it yourself or choose another --out")
-        own = {CONFIG, SOURCE, CHECKPOINTS, *(p.get("slug") for p in previous.get("prompts", []))}
+        own = {CONFIG, SOURCE, CHECKPOINTS, LOCK, *(p.get("slug") for p in previous.get("prompts", []))}
         foreign = sorted(p.name for p in out.iterdir() if p.name not in own)
         if foreign:
             raise UsageError(f"--overwrite: {out} holds files {TOOL} did not write ({', '.join(foreign[:5])}); refusing to replace it")
@@ -324,6 +415,54 @@ def check_prompts(prompts: Sequence[str], *, tiny: bool) -> None:
                 priors.check_prompt(p)
             except ValueError as err:
                 raise UsageError(str(err)) from None
+
+
+def _t5_token_count(tokenizer, text: str) -> int:
+    """Tokens the T5 would read of ``text`` untruncated: its pieces and ``</s>``."""
+    # a piece is at least one byte or a word's "▁" marker: 2 per byte is more than enough room
+    _, mask = tokenizer([text], max_length=2 * len(text.encode("utf-8")) + 2)
+    return int(mask.sum())
+
+
+def _clip_token_count(tokenizer, text: str) -> int:
+    """Tokens CLIP would read of ``text`` untruncated: bos, its BPE tokens, eos (the tokenizer truncates silently)."""
+    from tokenizers import Tokenizer
+
+    backend = Tokenizer.from_str(tokenizer._backend.to_str())
+    backend.no_truncation()
+    backend.no_padding()
+    return len(backend.encode(text).ids)
+
+
+def check_prompt_lengths(prompts: Sequence[str], priors, *, config, score_clip=None) -> None:
+    """Every prompt fits the context of each text encoder that reads it (UsageError saying how many tokens it has and
+    which encoder's limit it passes): the diffusion model's T5 reads the prompt with ``config.prompt_suffix``, CLIP (of
+    the loss and of the CLIP score) the prompt itself. A longer prompt would be cut off silently, e.g. before its species."""
+    stages = [s for s in (config.stage1, config.stage2) if s is not None]
+    readers = []  # (name, text suffix, token counter, limit)
+    if any(s.uses_diffusion for s in stages):
+        encoder = getattr(priors.text_encoder, "t5", priors.text_encoder)  # the tiny priors wrap their T5
+        tok = getattr(encoder, "tokenizer", None)
+        if tok is not None:
+            readers.append(("the diffusion model's T5 text encoder", config.prompt_suffix, lambda t, k=tok: _t5_token_count(k, t),
+                            int(tok.max_length)))
+    clip_toks = []
+    for clip in (priors.clip if any(s.guidance == "clip" for s in stages) else None, score_clip):
+        tok = None if clip is None else clip.tokenizer
+        if tok is not None and tok not in clip_toks:
+            clip_toks.append(tok)
+    for tok in clip_toks:
+        readers.append(("the CLIP text encoder", "", lambda t, k=tok: _clip_token_count(k, t), int(tok.max_length)))
+    for i, p in enumerate(prompts):
+        over = []
+        for name, suffix, count, limit in readers:
+            n = count(p + suffix)
+            if n > limit:
+                with_suffix = f" with the suffix {suffix!r}" if suffix else ""
+                over.append(f"{n} tokens{with_suffix} for {name}, which reads at most {limit}")
+        if over:
+            raise UsageError(f"prompt {i + 1} {p!r} is too long: " + "; ".join(over) + " (the rest would never be seen); "
+                             "shorten it")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -494,8 +633,9 @@ def run_one_stage(n: int, mesh, priors, emb, active: list[int], init: np.ndarray
         like = pl.initial_state(mesh, sub, config=config, key=keys, init_vertices=init[idx], system=system)
         try:
             state = pl.load_state(ckpt, like=like)
-        except ValueError as err:
-            raise UsageError(f"--resume: {ckpt} does not fit this run ({err}); use --overwrite to start again") from None
+        except ValueError as err:  # a corrupt (e.g. truncated) file or one of another state's layout
+            why = str(err).removeprefix(f"{ckpt}: ")
+            raise UsageError(f"--resume: cannot continue from {ckpt}: {why}; use --overwrite to start again") from None
     try:
         result = pl.run_stage(
             mesh, priors, sub, config=config, key=keys, init_vertices=init[idx], system=system, state=state,
@@ -587,11 +727,41 @@ def _poisson_system(mesh, systems: dict | None):
 
 
 def execute(args: argparse.Namespace, *, systems: dict | None = None) -> Summary:
-    """Validate, load, optimise, write; returns the summary (UsageError on bad input). ``systems``: see _poisson_system."""
-    from . import pipeline as pl
+    """Validate, load, optimise, write; returns the summary (UsageError on bad input). ``systems``: see _poisson_system.
 
+    OUT is claimed (OUT/.lock) before anything loads and released at the end whatever happens; once config.json says
+    "running", an error or Ctrl-C marks it "failed" or "interrupted" before it propagates.
+    """
     t_start = time.perf_counter()
     _check_flags(args)
+    claim = claim_out(args.out)
+    written: dict[str, Any] = {}
+    try:
+        return _execute(args, systems=systems, t_start=t_start, written=written)
+    except BaseException as exc:
+        if "run_doc" in written:
+            _mark_ended(args.out, written["run_doc"], exc)
+        raise
+    finally:
+        claim.release()
+
+
+def _mark_ended(out: Path, run_doc: dict[str, Any], exc: BaseException) -> None:
+    """Record in OUT/config.json that the run ended early: "interrupted" after Ctrl-C, else "failed" with the error."""
+    interrupted = isinstance(exc, KeyboardInterrupt)
+    error = "interrupted" if interrupted else (str(exc) if isinstance(exc, UsageError) else f"{type(exc).__name__}: {exc}")
+    run_doc.update(status="interrupted" if interrupted else "failed", error=error.splitlines()[0] if error else type(exc).__name__,
+                   finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"))
+    try:
+        write_json(out / CONFIG, run_doc)
+    except OSError:
+        pass  # the original error matters more than the status
+
+
+def _execute(args: argparse.Namespace, *, systems: dict | None, t_start: float, written: dict[str, Any]) -> Summary:
+    """The run in a claimed OUT; ``written["run_doc"]`` is set once OUT/config.json says "running"."""
+    from . import pipeline as pl
+
     prompts = list(args.prompts) or list(DEFAULT_PROMPTS)
     mode, previous = inspect_out(args.out, overwrite=args.overwrite, resume=args.resume)
     base = pl.preset(args.preset)
@@ -610,6 +780,7 @@ def execute(args: argparse.Namespace, *, systems: dict | None = None) -> Summary
     models = load_models(args.model, args.clip, need_diffusion=need_diffusion, need_clip=need_clip, score=args.score_views > 0)
     recommended = dict(models.tiny.recommended) if models.tiny is not None else {}
     config, origin, unused = resolve_config(args.preset, args, recommended)
+    check_prompt_lengths(prompts, models.priors, config=config, score_clip=models.score_clip)
     try:
         emb = pl.embed_prompts(models.priors, prompts, config=config)
     except ValueError as err:
@@ -631,8 +802,14 @@ def execute(args: argparse.Namespace, *, systems: dict | None = None) -> Summary
         raise UsageError(f"--resume: {args.out} was run with other settings ({', '.join(differ)} differ); use the same flags, "
                          "or --overwrite to start again")
     out = args.out
-    if mode == "replace":
-        shutil.rmtree(out)
+    if mode == "replace":  # everything but this run's lock
+        for item in out.iterdir():
+            if item.name == LOCK:
+                continue
+            if item.is_dir() and not item.is_symlink():
+                shutil.rmtree(item)
+            else:
+                item.unlink()
     out.mkdir(parents=True, exist_ok=True)
     (out / CHECKPOINTS).mkdir(exist_ok=True)
     run_doc = {
@@ -655,6 +832,7 @@ def execute(args: argparse.Namespace, *, systems: dict | None = None) -> Summary
         "versions": versions(),
     }
     write_json(out / CONFIG, run_doc)
+    written["run_doc"] = run_doc
     from .geometry import save_mesh
 
     save_mesh(out / SOURCE, mesh, overwrite=True)

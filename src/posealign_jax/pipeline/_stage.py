@@ -93,14 +93,16 @@ class _Shared:
     priors: Priors
 
 
-@partial(jax.tree_util.register_dataclass, data_fields=["emb", "V_init", "r0"], meta_fields=[])
+@partial(jax.tree_util.register_dataclass, data_fields=["emb", "V_init", "r0", "guidance_scale"], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class _Local:
-    """Per-prompt constants: embeddings, the stage's starting vertices and representation."""
+    """Per-prompt constants: embeddings, the stage's starting vertices and representation, and the CFG scale
+    (a traced value, so that another scale reuses the compiled step)."""
 
     emb: PromptEmbeddings
     V_init: Float[Array, "V 3"]
     r0: Array
+    guidance_scale: Float[Array, ""]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,7 +205,7 @@ def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, 
             reference = SDSReference(x0=sg(src_img.rgb * 2.0 - 1.0), cond=emb.reference, uncond=emb.uncond, ratio=config.reference_ratio)
         out = sds(
             priors.unet, priors.schedule, img.rgb * 2.0 - 1.0, key=k_guide, cond=emb.cond, uncond=emb.uncond,
-            guidance_scale=config.guidance_scale, t_range=config.t_range, reference=reference, sharing=config.sharing,
+            guidance_scale=local.guidance_scale, t_range=config.t_range, reference=reference, sharing=config.sharing,
         )
         g = out.loss / config.views
     reg = _regularizer(r, config)
@@ -246,6 +248,11 @@ def _step(state: StageState, local: _Local, shared: _Shared, *, config, settings
     if mesh is not None:
         f = jax.shard_map(f, mesh=mesh, in_specs=(P(PROMPT_AXIS), P(PROMPT_AXIS), P()), out_specs=P(PROMPT_AXIS), check_vma=False)
     return f(state, local, shared)
+
+
+def _static_config(config: StageConfig) -> StageConfig:
+    """``config`` as the compiled step sees it: the guidance scale, which the step reads from ``_Local``, fixed."""
+    return dataclasses.replace(config, guidance_scale=1.0)
 
 
 @partial(jax.jit, static_argnames=("kind",))
@@ -358,7 +365,8 @@ def _setup(mesh, prompts, *, config, key, init_vertices, system):
         history=jnp.full((Pn, config.steps, len(HISTORY_COLUMNS)), jnp.nan, jnp.float32),
         failed_step=jnp.full((Pn,), -1, jnp.int32),
     )
-    local = _Local(emb=prompts.arrays(), V_init=jnp.asarray(V_init, jnp.float32), r0=r0)
+    scale = jnp.full((Pn,), config.guidance_scale, jnp.float32)
+    local = _Local(emb=prompts.arrays(), V_init=jnp.asarray(V_init, jnp.float32), r0=r0, guidance_scale=scale)
     return state, local, system, V0_32, F, V_init
 
 
@@ -489,11 +497,13 @@ def run_stage(
     steps_run, compiles, retries = 0, 0, 0
     t0 = time.perf_counter()
     seen = set()
+    # the CFG scale enters the step as data (run_local.guidance_scale): one compilation serves every scale
+    step_config = _static_config(config)
     while done < target:
         if settings not in seen:
             seen.add(settings)
             compiles += 1
-        new_state, overflow = _step(run_state, run_local, shared, config=config, settings=settings, resolution=resolution, mesh=dmesh)
+        new_state, overflow = _step(run_state, run_local, shared, config=step_config, settings=settings, resolution=resolution, mesh=dmesh)
         if bool(np.any(np.asarray(_to_host(overflow)))):
             retries += 1
             if retries > MAX_OVERFLOW_RETRIES:
@@ -552,7 +562,14 @@ def save_state(path: str | os.PathLike, state: StageState) -> Path:
 
 
 def load_state(path: str | os.PathLike, *, like: StageState) -> StageState:
-    """Read a state written by :func:`save_state` into the structure of ``like`` (e.g. :func:`initial_state`)."""
+    """Read a state written by :func:`save_state` into the structure of ``like`` (e.g. :func:`initial_state`).
+
+    Raises:
+      ValueError: no such file, a file that is not a readable checkpoint (e.g. truncated), or another layout.
+    """
+    import zipfile
+    import zlib
+
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such checkpoint")
@@ -560,8 +577,8 @@ def load_state(path: str | os.PathLike, *, like: StageState) -> StageState:
         with np.load(path) as data:
             n = len([k for k in data.files if k.startswith("leaf_")])
             leaves = [data[f"leaf_{i:03d}"] for i in range(n)]
-    except (OSError, ValueError, KeyError) as err:
-        raise ValueError(f"{path}: not a readable checkpoint ({err})") from None
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error) as err:  # e.g. a truncated file
+        raise ValueError(f"{path}: not a readable checkpoint ({err or type(err).__name__})") from None
     ref, treedef = jax.tree_util.tree_flatten(like)
     if len(leaves) != len(ref):
         raise ValueError(f"{path}: {len(leaves)} arrays, this stage's state has {len(ref)}")
