@@ -20,7 +20,7 @@ import numpy as np
 import torch
 import transformers
 
-from posealign_jax.models._clip import CLIP, _params_from_state_dict, clip_config_from_dict
+from posealign_jax.models import CLIP, clip_config_from_dict, clip_params_from_state_dict
 
 CONFIGS = {
     # openai/clip-vit-base-patch32's architecture (151 M parameters), random weights.
@@ -56,7 +56,7 @@ def main() -> None:
     model = transformers.CLIPModel(hf_config).eval()
     state = {k: v.detach().numpy() for k, v in model.state_dict().items()}
     config = clip_config_from_dict(hf_config.to_dict())
-    clip = CLIP(params=_params_from_state_dict(config, state, "benchmark", jnp.float32), config=config)
+    clip = CLIP(params=clip_params_from_state_dict(config, state, "benchmark", jnp.float32), config=config)
 
     rng = np.random.default_rng(0)
     size = config.vision.image_size

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from posealign_jax.models._conv import WinogradPlan, winograd_conv3x3, winograd_plan
+from posealign_jax.models import WinogradPlan, winograd_conv3x3, winograd_plan
 
 # (name, batch, size, in channels, out channels)
 SHAPES = [

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 from bench_models import median_interleaved
 
-from posealign_jax.models._conv import WinogradPlan, banded_plan, winograd_conv3x3, winograd_plan
+from posealign_jax.models import WinogradPlan, banded_plan, winograd_conv3x3, winograd_plan
 
 # (batch, size, in channels, out channels)
 SHAPES = [(1, 64, 704, 704), (4, 64, 704, 704), (4, 64, 384, 192), (2, 64, 640, 640)]

@@ -23,8 +23,7 @@ import jax
 import numpy as np
 
 from posealign_jax.geometry import load_mesh, poisson_system
-from posealign_jax.pipeline import DragConfig, drag
-from posealign_jax.pipeline._drag import ADAM_LR, ANCHOR_TOLERANCE, HANDLE_TOLERANCE
+from posealign_jax.pipeline import ADAM_LR, ANCHOR_TOLERANCE, HANDLE_TOLERANCE, DragConfig, drag
 
 REPEATS = 5
 ADAM_REPEATS = 2

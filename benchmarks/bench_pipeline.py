@@ -36,7 +36,6 @@ from posealign_jax import pipeline as pl
 from posealign_jax.geometry import mesh_from_arrays, poisson_system
 from posealign_jax.guidance import SDSReference, clip_loss, schedule_from_config, sds
 from posealign_jax.models import CLIPConfig, CLIPTextConfig, CLIPVisionConfig, clip_from_config, unet_from_config
-from posealign_jax.pipeline import _stage
 from posealign_jax.render import backgrounds, render, sample_cameras
 
 UNET = {
@@ -95,7 +94,7 @@ def main():
         import warnings
 
         from posealign_jax import priors as tiny_priors
-        from posealign_jax.run import DEFAULT_PROMPTS, load_source
+        from posealign_jax.pipeline import DEFAULT_PROMPTS, load_source
 
         mesh = load_source(None, None)[0]
         with warnings.catch_warnings():
@@ -104,7 +103,7 @@ def main():
         rec = bundle.manifest.get("recommended", {})
         R = int(rec.get("resolution", R))
         stage2_extra = {"guidance_scale": float(rec["guidance_scale"])} if "guidance_scale" in rec else {}
-        priors = bundle.as_priors()
+        priors = pl.Priors.from_tiny(bundle)
         unet, clip, schedule = priors.unet, priors.clip, priors.schedule
     else:
         ico = trimesh.creation.icosphere(args.subdivisions)
@@ -142,19 +141,19 @@ def main():
                     texts=tuple(f"p{i}" for i in range(P)), clip_text=jnp.asarray(text),
                     clip_base=jnp.zeros_like(jnp.asarray(text)), cond=states, reference=states, uncond=jnp.zeros_like(states),
                 )
-            state, local, system_, V0_32, F_, V_init = _stage._setup(
+            state, local, system_, V0_32, F_, V_init = pl.setup_stage(
                 mesh, emb, config=config, key=jax.random.PRNGKey(2), init_vertices=None, system=system
             )
-            settings = _stage._plan(config, V_init, np.asarray(mesh.faces), R)
-            shared = _stage._Shared(system=system, V0=V0, F=F, priors=priors.for_device())
-            step = lambda s: _stage._step(s, local, shared, config=config, settings=settings, resolution=R, mesh=None)  # noqa: E731
+            settings = pl.plan_stage_raster(config, V_init, np.asarray(mesh.faces), R)
+            shared = pl.StageShared(system=system, V0=V0, F=F, priors=priors.for_device())
+            step = lambda s: pl.stage_step(s, local, shared, config=config, settings=settings, resolution=R, mesh=None)  # noqa: E731
             t_step, c_step = timed(step, state, repeats=args.repeats)
             keys = jax.random.split(jax.random.PRNGKey(3), P)
             kind = config.representation
 
             @jax.jit
             def solve(params):
-                return jax.vmap(jax.grad(lambda r, r0: jnp.sum(_stage._delta_vertices(system, kind, r - r0) ** 2)))(params, local.r0)
+                return jax.vmap(jax.grad(lambda r, r0: jnp.sum(pl.delta_vertices(system, kind, r - r0) ** 2)))(params, local.r0)
 
             Vs = jnp.broadcast_to(V0, (P, *V0.shape)) + 0.0
 

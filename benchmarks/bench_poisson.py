@@ -28,10 +28,9 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import trimesh
 
-import posealign_jax.geometry._poisson as poisson_module
 from _timing import median_interleaved
 from posealign_jax.geometry import load_mesh, mesh_from_arrays, poisson_system, solve_poisson, vertices_from_jacobians
-from posealign_jax.geometry._host_call import FAST_HOST_CALL, host_columns, host_columns_pure_callback
+from posealign_jax.geometry import FAST_HOST_CALL, host_call, host_columns_pure_callback
 
 SHARED = Path(__file__).resolve().parents[1] / "tests" / "data" / "meshes"
 
@@ -122,12 +121,9 @@ def bench_mesh(name, mesh, backends, rows, pure_callback_too=False):
             if pure_callback_too:
                 # the same backend with its host call patched to the pure_callback fallback, traced now (first calls)
                 slow, _ = solve_functions(system, b, b3, J, J3, target)
-                poisson_module.host_columns = host_columns_pure_callback
-                try:
+                with host_call(host_columns_pure_callback):
                     for f in slow.values():
                         f()
-                finally:
-                    poisson_module.host_columns = host_columns
                 paths["pure_callback"] = slow
         # every path's functions timed in one interleaved loop, so the ratios compare like with like
         flat = {(path, k): f for path, fs in paths.items() for k, f in fs.items()}

@@ -23,7 +23,7 @@ from posealign_jax.geometry import (
     self_intersecting_faces,
     self_intersection_ratio,
 )
-from posealign_jax.geometry._quality import _candidate_pairs, _integer_shift, _triangles_meet
+from posealign_jax.geometry import candidate_pairs, integer_shift, triangles_meet
 
 REPEATS = 3
 SHARED_MESHES = Path(__file__).resolve().parents[1] / "tests" / "data" / "meshes"
@@ -65,10 +65,10 @@ def brute_force_ratio(V, F) -> float:
     keep = ~(F[i][:, :, None] == F[j][:, None, :]).any(axis=(1, 2))
     i, j = i[keep], j[keep]
     mask = np.zeros(len(F), dtype=bool)
-    shift = _integer_shift(V)
+    shift = integer_shift(V)
     for s in range(0, len(i), 1 << 18):
         ci, cj = i[s : s + (1 << 18)], j[s : s + (1 << 18)]
-        hit = _triangles_meet(V[F[ci]], V[F[cj]], shift)
+        hit = triangles_meet(V[F[ci]], V[F[cj]], shift)
         mask[ci[hit]] = mask[cj[hit]] = True
     return float(mask.mean())
 
@@ -91,7 +91,7 @@ def main() -> None:
     print("| mesh | faces | candidate pairs | broad phase s | self-intersection s | ratio | aspect s | curvature sim. s |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for name, (V, F) in meshes.items():
-        t_broad, (i, _) = best_time(lambda: _candidate_pairs(V, F))
+        t_broad, (i, _) = best_time(lambda: candidate_pairs(V, F))
         t_self, ratio = best_time(lambda: self_intersection_ratio(V, F))
         t_aspect, _ = best_time(lambda: mean_aspect_ratio(V, F))
         V1 = V + 1e-3 * rng.normal(size=V.shape)  # a non-developable perturbation (the flat grid needs it)

@@ -15,11 +15,11 @@ import torch
 from bench_models import CONFIGS, median_interleaved
 from diffusers import UNet2DConditionModel
 
-from posealign_jax.models import _conv, unet_from_state_dict
+from posealign_jax.models import WinogradPlan, unet_from_state_dict, winograd_plan, winograd_plan_rule
 
 
 def main() -> None:
-    rule = _conv.winograd_plan
+    rule = winograd_plan
     banded = {}
 
     def traced_rule(shape, features, kernel, dtype):
@@ -30,7 +30,7 @@ def main() -> None:
 
     def one_band(shape, features, kernel, dtype):
         p = rule(shape, features, kernel, dtype)
-        return None if p is None else _conv.WinogradPlan(bands=1, band_rows=p.bands * p.band_rows)
+        return None if p is None else WinogradPlan(bands=1, band_rows=p.bands * p.band_rows)
 
     variants = {"rule": traced_rule, "one_band": one_band, "xla": lambda *a: None}
     for arg in sys.argv[1:] or ["xl_narrow64:5"]:
@@ -43,14 +43,11 @@ def main() -> None:
         t = jnp.asarray(rng.integers(20, 980, batch).astype(np.float32))
         s = jnp.asarray(rng.standard_normal((batch, text_len, config["encoder_hid_dim"])).astype(np.float32))
         fns, outs = {}, {}
-        try:
-            for v, plan in variants.items():
-                _conv.winograd_plan = plan  # read by conv2d at trace time
+        for v, plan in variants.items():
+            with winograd_plan_rule(plan):  # read by conv2d at trace time
                 c = jax.jit(lambda u, x, t, s: u(x, t, s)).lower(unet, x, t, s).compile()
-                outs[v] = np.asarray(c(unet, x, t, s))
-                fns[v] = lambda c=c: jax.block_until_ready(c(unet, x, t, s))
-        finally:
-            _conv.winograd_plan = rule
+            outs[v] = np.asarray(c(unet, x, t, s))
+            fns[v] = lambda c=c: jax.block_until_ready(c(unet, x, t, s))
         med = median_interleaved(fns, repeats=int(repeats))
         err = max(float(np.abs(o - outs["xla"]).max()) for o in outs.values())
         print(f"{name}: banded layers under the rule {banded or 'none'}; max |output - XLA's| {err:.1e}")

@@ -25,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 import trimesh
 
-from posealign_jax.geometry._poisson import _HostCholesky
+from posealign_jax.geometry import HostCholesky
 
 SIMPLICIAL, SUPERNODAL = 0, 2  # CHOLMOD_SIMPLICIAL, CHOLMOD_SUPERNODAL
 
@@ -106,7 +106,7 @@ def main():
         pin[0] = True
         keep = sp.diags((~pin).astype(float))
         Lp = (keep @ L @ keep + sp.diags(pin.astype(float))).tocsc()
-        ref, simp, sup = _HostCholesky(Lp.tocsr()), _Cholmod(lib, Lp, SIMPLICIAL), _Cholmod(lib, Lp, SUPERNODAL)
+        ref, simp, sup = HostCholesky(Lp.tocsr()), _Cholmod(lib, Lp, SIMPLICIAL), _Cholmod(lib, Lp, SUPERNODAL)
         assert simp.nsuper == 0 and sup.nsuper > 0, (simp.nsuper, sup.nsuper)
         rng = np.random.default_rng(0)
         for k in (1, 3, 4, 9, 12):

@@ -21,8 +21,7 @@ import scipy.sparse as sp
 import trimesh
 
 from _timing import median_interleaved
-from posealign_jax.geometry._host_call import FAST_HOST_CALL, host_columns, host_columns_pure_callback
-from posealign_jax.geometry._poisson import _HostCholesky
+from posealign_jax.geometry import FAST_HOST_CALL, HostCholesky, host_columns, host_columns_pure_callback
 
 
 def identity(x: np.ndarray) -> np.ndarray:
@@ -58,7 +57,7 @@ def threaded_solves():
     pool = ThreadPoolExecutor(2)
     for sub in (5, 6):
         L = pinned_laplacian(sub)
-        s1, s2 = _HostCholesky(L), _HostCholesky(L)
+        s1, s2 = HostCholesky(L), HostCholesky(L)
         rng = np.random.default_rng(0)
         for k, split in ((3, 2), (9, 4)):
             b = rng.standard_normal((L.shape[0], k))

@@ -10,7 +10,7 @@ measurement, not a code path of the package (benchmarks/RESULTS.md, "3×3 convol
 """
 import time, sys
 import numpy as np, jax, jax.numpy as jnp
-from posealign_jax.models import _conv
+from posealign_jax.models import WinogradPlan, winograd_conv3x3, winograd_plan
 
 BT = np.array([[4,0,-5,0,1,0],[0,-4,-4,1,1,0],[0,4,-4,-1,1,0],[0,-2,-1,2,1,0],[0,2,-1,-2,1,0],[0,4,0,-5,0,1]], np.float64)
 G = np.array([[1/4,0,0],[-1/6,-1/6,-1/6],[-1/6,1/6,-1/6],[1/24,1/12,1/6],[1/24,-1/12,1/6],[0,0,1]], np.float64)
@@ -54,8 +54,8 @@ def xla(x, k):
     return jax.lax.conv_general_dilated(x, k, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
 def w23(x, k):
-    plan = _conv.winograd_plan(x.shape, k.shape[-1], (3, 3), jnp.float32) or _conv.WinogradPlan(1, x.shape[1] // 2)
-    return _conv.winograd_conv3x3(x, k, plan)
+    plan = winograd_plan(x.shape, k.shape[-1], (3, 3), jnp.float32) or WinogradPlan(1, x.shape[1] // 2)
+    return winograd_conv3x3(x, k, plan)
 
 shapes = [(1, 64, 64, 192, 192), (1, 64, 64, 384, 192), (1, 32, 32, 384, 384), (1, 32, 32, 576, 384), (1, 16, 16, 576, 576), (1, 16, 16, 768, 576), (1, 8, 8, 768, 768), (4, 64, 64, 128, 128)]
 if len(sys.argv) > 1: shapes = shapes[:int(sys.argv[1])]

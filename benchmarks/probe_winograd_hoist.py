@@ -7,19 +7,19 @@ same with the transformed weights ``G g Gᵀ`` given, and the transform alone, o
 not a code path of the package (benchmarks/RESULTS.md, "3×3 convolutions").
 """
 import time, numpy as np, jax, jax.numpy as jnp
-from posealign_jax.models import _conv
+from posealign_jax.models import WINOGRAD_GG, winograd_conv3x3, winograd_input_tiles, winograd_output_tiles, winograd_plan
 hi = jax.lax.Precision.HIGHEST
 def w23_pre(x, u):
     b, h, w, c = x.shape; o = u.shape[-1]
     xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0))); rows, cols = h // 2, w // 2
-    v = _conv._input_tiles(xp, rows, cols)
+    v = winograd_input_tiles(xp, rows, cols)
     m = jax.lax.dot_general(v, u, (((2,), (1,)), ((0,), (0,))), precision=hi)
-    return _conv._output_tiles(m.reshape(16, b, rows, cols, o))
+    return winograd_output_tiles(m.reshape(16, b, rows, cols, o))
 def tr(k):
     c, o = k.shape[2:]
-    return jnp.dot(jnp.asarray(_conv._GG), k.reshape(9, c * o), precision=hi).reshape(16, c, o)
+    return jnp.dot(jnp.asarray(WINOGRAD_GG), k.reshape(9, c * o), precision=hi).reshape(16, c, o)
 def w23(x, k):
-    return _conv.winograd_conv3x3(x, k, _conv.winograd_plan(x.shape, k.shape[-1], (3, 3), jnp.float32))
+    return winograd_conv3x3(x, k, winograd_plan(x.shape, k.shape[-1], (3, 3), jnp.float32))
 rng = np.random.default_rng(0)
 for (b, h, w, c, o) in [(1, 64, 64, 192, 192), (1, 64, 64, 384, 192), (1, 32, 32, 384, 384), (1, 32, 32, 576, 384), (1, 16, 16, 576, 576)]:
     x = jnp.asarray(rng.normal(size=(b, h, w, c)), jnp.float32); k = jnp.asarray(rng.normal(size=(3, 3, c, o)), jnp.float32)

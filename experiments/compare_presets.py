@@ -6,7 +6,7 @@ the evaluator's species accuracy for the prompt's species (single views) and pos
 source's voted pose), next to the geometry that tells a real gain from a collapse (volume relative to the source,
 mean aspect ratio, self-intersection ratio, Gaussian-curvature similarity) and the tiny CLIP's score. Every number
 is a mean over prompts and seeds (± the standard deviation over seeds of the per-seed means). Each prompt-run is
-judged by the clean-mesh gates of its metrics.json (``evaluate.clean_mesh_gates``: aspect ratio, self-intersections,
+judged by the clean-mesh gates of its metrics.json (``metrics.clean_mesh_gates``: aspect ratio, self-intersections,
 volume); "unclean" counts the prompt-runs that fail one, and "hits" those with species accuracy ≥ 0.75, pose kept
 ≥ 0.75 and a clean mesh: a gate failure is a miss, whatever the evaluator says.
 
@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from posealign_jax import run as run_cli
+from posealign_jax.pipeline import CONFIG, prompt_slugs
 
 PRESETS = ("posealign", "no_sharing", "meshup", "textdeformer", "no_stage1")
 SECTION = "## Presets on the default job"
@@ -53,13 +54,13 @@ SOURCE_IDENTITY = {"volume_ratio": "1", "gaussian_curvature_similarity": "1", "p
 
 
 def _finished(folder: Path) -> list[dict] | None:
-    cfg = folder / run_cli.CONFIG
+    cfg = folder / CONFIG
     if not cfg.is_file():
         return None
     doc = json.loads(cfg.read_text())
     prompts = doc.get("prompts") or []
     out = []
-    for slug in [q["slug"] if isinstance(q, dict) else s for q, s in zip(prompts, run_cli.prompt_slugs(
+    for slug in [q["slug"] if isinstance(q, dict) else s for q, s in zip(prompts, prompt_slugs(
             [q["text"] if isinstance(q, dict) else q for q in prompts]))]:
         m = folder / slug / "metrics.json"
         if not m.is_file():
@@ -74,7 +75,7 @@ def run_one(folder: Path, preset: str, seed: int, extra: list[str]) -> list[dict
     if done is not None:
         return done
     argv = ["--preset", preset, "--seed", str(seed), "--out", str(folder), "--quiet", *extra]
-    if (folder / run_cli.CONFIG).is_file():
+    if (folder / CONFIG).is_file():
         argv.append("--resume")
     code = run_cli.main(argv)
     done = _finished(folder)
@@ -185,17 +186,17 @@ def write_section(path: Path, section: str) -> None:
 def render_figure(runs: dict[str, Path], path: Path, *, seed: int, size: int = 80) -> Path:
     """One picture of the comparison: the source, then per preset (its first seed's run folder) a row per prompt,
     rendered afresh from the same four azimuths as the runs' ``renders.png``."""
-    from posealign_jax.evaluate import load_deformed
+    from posealign_jax.metrics import load_deformed
     from posealign_jax.geometry import load_mesh
     from posealign_jax.pipeline import grid_views, picture_radius, picture_settings, render_grid
 
     first = next(iter(runs.values()))
-    cfg = json.loads((first / run_cli.CONFIG).read_text())
+    cfg = json.loads((first / CONFIG).read_text())
     source = load_mesh(first / "source.obj", up=cfg.get("mesh", {}).get("up"))
     V0, F = np.asarray(source.vertices), np.asarray(source.faces)
     rows = [("source", V0)]
     for preset, folder in runs.items():
-        doc = json.loads((folder / run_cli.CONFIG).read_text())
+        doc = json.loads((folder / CONFIG).read_text())
         for q in doc["prompts"]:
             rows.append((f"{preset}\n{q['text']}", load_deformed(folder / q["slug"] / "mesh.obj", source)))
     radius = picture_radius(*(V for _, V in rows))

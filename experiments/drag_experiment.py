@@ -36,7 +36,7 @@ from posealign_jax.geometry import (
     poisson_system,
 )
 from posealign_jax.pipeline import drag
-from posealign_jax.pipeline._drag_picture import drag_picture
+from posealign_jax.pipeline import drag_picture
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_MESHES = REPO / "tests" / "data" / "meshes"  # copies of ../shared/meshes

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import sys
 
-from posealign_jax.priors._cli import parse_config
-from posealign_jax.priors._eval_priors import EvalPriorsConfig, run
+from posealign_jax.cli import parse_config
+from posealign_jax.priors import EvalPriorsConfig
+from posealign_jax.priors import eval_priors as run
 
 
 def main(argv=None) -> None:

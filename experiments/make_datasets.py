@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import sys
 
-from posealign_jax.priors._cli import parse_config, write_json
-from posealign_jax.priors._datasets import DatasetsConfig, run
+from posealign_jax.cli import parse_config, write_json
+from posealign_jax.priors import DatasetsConfig
+from posealign_jax.priors import make_datasets as run
 
 
 def main(argv=None) -> None:

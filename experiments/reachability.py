@@ -22,9 +22,9 @@ paper default + W · mean‖JₜᵀJₜ − (tr/2) I‖² on the tangent-plane r
 anisotropy, i.e. what degrades triangle aspect ratios; it lets faces grow or shrink uniformly).
 
 At each checkpoint step (``--checkpoints``, default 120 300 800) the mesh is judged with the shipped evaluator
-(``priors._evaluator.evaluate_meshes``, 16 views, key PRNGKey(0); the mesh is passed ``--eval-repeats`` times, each
+(``priors.evaluate_meshes``, 16 views, key PRNGKey(0); the mesh is passed ``--eval-repeats`` times, each
 copy gets its own 16 views, so species accuracy and pose kept are fractions of repeats; copy 0 is exactly the
-single-mesh call) and with ``evaluate.quality_metrics``. Gates: mean aspect ≤ 2 × the source's, self-intersection
+single-mesh call) and with ``metrics.quality_metrics``. Gates: mean aspect ≤ 2 × the source's, self-intersection
 ≤ 0.02, volume ratio within 0.5–2 × (target volume / source volume). Pass: species ≥ 0.99, pose kept ≥ 0.75, gates.
 
 Writes one JSON per (pair, regulariser) under experiments/_work/reach/ and prints a markdown table.
@@ -56,14 +56,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from posealign_jax import evaluate as pev
+from posealign_jax import metrics as pev
 from posealign_jax import priors as ppriors
 from posealign_jax import render as prender
 from posealign_jax.geometry import face_jacobians, face_normals, poisson_system
-from posealign_jax.pipeline import Stage2Config
-from posealign_jax.pipeline._stage import _delta_vertices
-from posealign_jax.priors import _evaluator, world
-from posealign_jax.run import DEFAULT_FACES, DEFAULT_POSE, DEFAULT_SPECIES
+from posealign_jax.cli import jsonable
+from posealign_jax.pipeline import DEFAULT_FACES, DEFAULT_POSE, DEFAULT_SPECIES, Stage2Config, delta_vertices
+from posealign_jax.priors import world
 
 OUT = Path(__file__).resolve().parent / "_work" / "reach"
 RES, VIEWS, HEADROOM = 32, 4, 3.0
@@ -122,7 +121,7 @@ def make_step(lr: float, fit_scale: float, alpha_weight: float, form: str, weigh
     @partial(jax.jit, static_argnames=("settings_s",))
     def step(J, opt_state, cams, lights, rgb_t, alpha_t, V0, J0, F, normals, system, *, settings_s):
         def loss(J):
-            V = V0 + _delta_vertices(system, "jacobian", J - J0)
+            V = V0 + delta_vertices(system, "jacobian", J - J0)
             img = prender.render(V, F, cams, lights=lights, resolution=RES, background="white", settings=settings_s, on_overflow="flag")
             mse = jnp.mean((img.rgb - rgb_t) ** 2)
             sil = jnp.mean((img.alpha - alpha_t) ** 2)
@@ -139,7 +138,7 @@ def make_step(lr: float, fit_scale: float, alpha_weight: float, form: str, weigh
 
 def judge(evaluator, V, F, species: str, pose: str, repeats: int) -> dict:
     V, F = np.asarray(V, np.float32), np.asarray(F, np.int32)
-    r = _evaluator.evaluate_meshes(evaluator, [(V, F)] * repeats, species=[species] * repeats, poses=[pose] * repeats,
+    r = ppriors.evaluate_meshes(evaluator, [(V, F)] * repeats, species=[species] * repeats, poses=[pose] * repeats,
                                    key=jax.random.PRNGKey(0), views=16)
     return {"species_accuracy": r["species_accuracy"], "pose_kept": r["pose_kept"],
             "view_species_accuracy": r["view_species_accuracy"], "species_votes": r["species_votes"],
@@ -209,7 +208,7 @@ def fit_pair(src_species, src_pose, tgt_species, form, weight, *, steps_ck, alph
         n += 1
         if n in steps_ck:
             te = time.perf_counter()
-            V = np.asarray(s["V0"] + _delta_vertices(s["system"], "jacobian", J - s["J0"]), np.float64)
+            V = np.asarray(s["V0"] + delta_vertices(s["system"], "jacobian", J - s["J0"]), np.float64)
             q = pev.quality_metrics(s["V0n"], V, s["Fn"])
             j = judge(evaluator, V, s["Fn"], tgt_species, src_pose, repeats)
             d = J - jnp.eye(3)
@@ -303,7 +302,7 @@ def main(argv=None) -> int:
                       f"{d['target']['judged']['species_votes']} {d['target']['judged']['pose_votes']}; vol target/source "
                       f"{d['target']['volume_ratio_target_over_source']:.2f}; {d['ms_per_step']:.0f} ms/step, "
                       f"compile {d['compile_plus_first_step_s']:.1f} s, wall {d['wall_s']:.0f} s", flush=True)
-                (OUT / f"{_stem(src_species, src_pose, tgt, form, weight, aw)}.json").write_text(json.dumps(pev.jsonable(d), indent=1))
+                (OUT / f"{_stem(src_species, src_pose, tgt, form, weight, aw)}.json").write_text(json.dumps(jsonable(d), indent=1))
                 rows.append(d)
     print(table(rows))
     return 0

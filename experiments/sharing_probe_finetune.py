@@ -32,8 +32,7 @@ from posealign_jax import priors as ppriors
 from posealign_jax import render
 from posealign_jax.models import Reference
 from posealign_jax.priors import world
-from posealign_jax.priors._evaluator import classify
-from posealign_jax.priors._eval_priors import prompt_for
+from posealign_jax.priors import classify, prompt_for
 
 import sharing_sampling as ss  # noqa: E402  (this folder)
 

@@ -30,9 +30,7 @@ from posealign_jax import priors as ppriors
 from posealign_jax import render
 from posealign_jax.models import Reference, Sharing
 from posealign_jax.priors import world
-from posealign_jax.priors._eval_priors import prompt_for
-from posealign_jax.priors._evaluator import classify
-from posealign_jax.priors._train_diffusion import ddpm_step
+from posealign_jax.priors import classify, ddpm_step, prompt_for
 
 
 def source_views(species: str, pose: str, n: int, *, seed: int, resolution: int) -> np.ndarray:

@@ -36,8 +36,7 @@ def main(argv=None) -> None:
     from posealign_jax.guidance import load_schedule
     from posealign_jax.models import load_t5, load_unet
     from posealign_jax.priors import world
-    from posealign_jax.priors._eval_priors import if_sample_metrics
-    from posealign_jax.priors._evaluator import load_evaluator
+    from posealign_jax.priors import if_sample_metrics, load_evaluator
 
     snap = Path(a.if_run) / "snapshot"
     unet, schedule, t5 = load_unet(snap / "unet"), load_schedule(snap), load_t5(snap)

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import sys
 
-from posealign_jax.priors._cli import parse_config, write_json
-from posealign_jax.priors._train_evaluator import EvaluatorTrainConfig, run
+from posealign_jax.cli import parse_config, write_json
+from posealign_jax.priors import EvaluatorTrainConfig
+from posealign_jax.priors import train_evaluator as run
 
 
 def main(argv=None) -> None:

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import sys
 
-from posealign_jax.priors._cli import parse_config, write_json
-from posealign_jax.priors._train_diffusion import DiffusionTrainConfig, run
+from posealign_jax.cli import parse_config, write_json
+from posealign_jax.priors import DiffusionTrainConfig
+from posealign_jax.priors import train_diffusion as run
 
 
 def main(argv=None) -> None:

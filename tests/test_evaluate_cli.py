@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from test_run_cli import PROMPTS, SYSTEMS, args_for, build_bundle, read_obj, write_uv_obj
 
-from posealign_jax import evaluate, run
+from posealign_jax import evaluate, metrics, run
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,7 @@ def test_evaluate_explicit_meshes_against_hand_computed_values(files, tmp_path, 
     # a similar copy is as clean as the source; its volume gate uses the source (no evaluator here)
     assert big["gates"]["clean"] and big["gates"]["volume_reference"] == "source"
     np.testing.assert_allclose(big["normalized_volume_ratio"], 1.0, rtol=1e-6)
-    v0 = evaluate.signed_volume(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]), np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
+    v0 = metrics.signed_volume(np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]), np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]]))
     np.testing.assert_allclose(v0, 1 / 6)  # the unit tetrahedron, outward-oriented
 
 
@@ -191,7 +191,7 @@ def test_clean_mesh_gates_fail_each_on_its_own_figure():
 
     m = world.make_creature("pig", "standing", seed=world.HELD_OUT.seed_start, target_faces=800)
     V0, F = np.asarray(m.vertices, np.float64), np.asarray(m.faces)
-    gates = lambda V, **kw: evaluate.clean_mesh_gates(evaluate.quality_metrics(V0, V, F), **kw)  # noqa: E731
+    gates = lambda V, **kw: metrics.clean_mesh_gates(metrics.quality_metrics(V0, V, F), **kw)  # noqa: E731
     assert gates(V0)["clean"] and gates(V0 * 3.0)["clean"]  # a scaled copy: same shape, same normalised volume
     # a 6x stretch along the longest side: the faces' aspect ratios grow, and the normalised volume shrinks ~36x
     stretch = np.ones(3)
@@ -213,6 +213,6 @@ def test_world_volume_reference_is_held_out_creatures_of_the_species_and_pose():
     from posealign_jax.priors import world
 
     src = world.make_creature("dachshund", "sitting", seed=world.HELD_OUT.seed_start, target_faces=800)
-    v0 = evaluate.signed_volume(evaluate._unit_box(src.vertices), np.asarray(src.faces))
-    pig, giraffe = (evaluate.world_volume_ratio(s, "sitting", v0, n=2) for s in ("pig", "giraffe"))
+    v0 = metrics.signed_volume(metrics._unit_box(src.vertices), np.asarray(src.faces))
+    pig, giraffe = (metrics.world_volume_ratio(s, "sitting", v0, n=2) for s in ("pig", "giraffe"))
     assert pig > giraffe > 1.0  # a pig fills its box more than a giraffe, and both more than a dachshund

@@ -16,6 +16,7 @@ import pytest
 from posealign_jax import priors
 from posealign_jax.guidance import load_schedule, schedule_from_config
 from posealign_jax.models import clip_from_config
+from posealign_jax.pipeline import Priors
 from posealign_jax.models._tokenizers import load_clip_tokenizer as _load_clip_tok
 from posealign_jax.priors import _train_clip as tc
 from posealign_jax.priors import _train_diffusion as td
@@ -343,10 +344,10 @@ def test_bundle_round_trip_through_the_snapshot_loaders(tmp_path, tokenizers):
     assert tiny.check_prompts(["a giraffe", "a 3d rendering of a pig, a 3d rendering", ""]) == ("giraffe", "pig", "")
     with pytest.raises(ValueError, match="giraffe, pig, dachshund, horse, elephant, teddy bear"):
         tiny.check_prompts(["a zebra"])
-    states = tiny.as_priors().text_encoder(["a giraffe, a 3d rendering", ""])
+    states = Priors.from_tiny(tiny).text_encoder(["a giraffe, a 3d rendering", ""])
     assert states.shape == (2, 32, TINY_IF.text_width)
     with pytest.raises(ValueError, match="tiny priors know"):
-        tiny.as_priors().text_encoder(["a zebra, a 3d rendering"])
+        Priors.from_tiny(tiny).text_encoder(["a zebra, a 3d rendering"])
     # the same folder is a DeepFloyd-IF pipeline root for the pipeline's own loader
     from posealign_jax.pipeline import load_priors
 

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from posealign_jax import priors, run
+from posealign_jax import metrics, priors, run
+from posealign_jax.pipeline import _job as job_module  # the job's own module: its load_models is replaced below
 from posealign_jax.priors import world
 
 RES = 16
@@ -324,7 +325,7 @@ def test_an_out_in_use_by_another_run_is_refused_and_a_stale_lock_taken_over(fil
 
 
 def test_an_out_that_cannot_be_created_is_refused_before_any_model_loads(files, tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(run, "load_models", lambda *a, **k: pytest.fail("models loaded before --out was checked"))
+    monkeypatch.setattr(job_module, "load_models", lambda *a, **k: pytest.fail("models loaded before --out was checked"))
     plain = tmp_path / "plain.txt"
     plain.write_text("mine")
     for out in (Path("/proc/x"), plain / "sub", plain / "sub" / "deeper", plain):
@@ -370,12 +371,12 @@ def test_a_prompt_longer_than_the_text_encoders_context_is_refused(files, capsys
 
 def test_a_run_that_ends_early_is_marked_and_overwrite_accepts_it(files, monkeypatch):
     out = files["root"] / "ended_early"
-    real = run.compute_metrics
+    real = metrics.compute_metrics
 
     def interrupt(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(run, "compute_metrics", interrupt)
+    monkeypatch.setattr(metrics, "compute_metrics", interrupt)
     assert main(args_for(files["bundle"], files["mesh"], out, *ZERO_STEPS)) == run.INTERRUPTED
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["status"] == "interrupted" and not (out / ".lock").exists()
@@ -383,12 +384,12 @@ def test_a_run_that_ends_early_is_marked_and_overwrite_accepts_it(files, monkeyp
     def boom(*a, **k):
         raise RuntimeError("boom")
 
-    monkeypatch.setattr(run, "compute_metrics", boom)
+    monkeypatch.setattr(metrics, "compute_metrics", boom)
     with pytest.raises(RuntimeError, match="boom"):
         main(args_for(files["bundle"], files["mesh"], out, *ZERO_STEPS, "--overwrite"))
     cfg = json.loads((out / "config.json").read_text())
     assert cfg["status"] == "failed" and cfg["error"] == "RuntimeError: boom" and not (out / ".lock").exists()
-    monkeypatch.setattr(run, "compute_metrics", real)
+    monkeypatch.setattr(metrics, "compute_metrics", real)
     assert main(args_for(files["bundle"], files["mesh"], out, *ZERO_STEPS, "--overwrite")) == 0
     assert json.loads((out / "config.json").read_text())["status"] == "done"
 

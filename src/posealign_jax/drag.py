@@ -20,20 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-USAGE_ERROR = 2
-
-
-class UsageError(Exception):
-    """A bad command line or input, reported as one line with exit status 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # argparse would print the usage block and exit itself
-        raise UsageError(message)
+from . import cli
+from .cli import USAGE_ERROR, UsageError  # noqa: F401 (the exit status of bad input)
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = _Parser(
+    p = cli.Parser(
         prog="python -m posealign_jax.drag",
         description="Drag handle vertices of a mesh while anchors stay fixed; the rest follows a "
         "Laplacian (biharmonic-like) or Jacobian (harmonic-like) representation.",
@@ -139,10 +131,8 @@ def run(args: argparse.Namespace) -> dict:
     """Load, solve, write meshes + picture + summary; returns the summary (UsageError on bad input)."""
     import jax
 
-    from .evaluate import write_json
     from .geometry import MeshError, load_mesh, poisson_system, save_mesh
-    from .pipeline import DragConfig, DragError, drag
-    from .pipeline._drag_picture import drag_picture
+    from .pipeline import DragConfig, DragError, drag, drag_picture
 
     out = args.out if args.out is not None else Path("runs") / "drag" / args.mesh.stem
     if out.exists() and not out.is_dir():
@@ -208,24 +198,23 @@ def run(args: argparse.Namespace) -> dict:
     picture = drag_picture(mesh.faces, panels, V0, h, targets, a, size=args.picture_size)
     picture.save(out / "drag.png")
     summary["picture"] = "drag.png"
-    write_json(out / "drag.json", summary)  # strict JSON: a non-finite number is written as null
+    cli.write_json(out / "drag.json", summary)  # strict JSON: a non-finite number is written as null
     return summary
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the exit status (0, or 2 after a one-line error on stderr)."""
-    try:
-        args = _parser().parse_args(argv)
-        summary = run(args)
-    except UsageError as exc:
-        print(f"drag: error: {exc}", file=sys.stderr)
-        return USAGE_ERROR
-    for rep, res in summary["results"].items():
-        print(
-            f"{rep}: handle error {res['handle_error']:.2e}, anchor error {res['anchor_error']:.2e}, "
-            f"{res['iterations']} iterations, {res['wall_time_s']:.2f} s -> {res['file']}"
-        )
-    return 0
+
+    def body() -> int:
+        summary = run(_parser().parse_args(argv))
+        for rep, res in summary["results"].items():
+            print(
+                f"{rep}: handle error {res['handle_error']:.2e}, anchor error {res['anchor_error']:.2e}, "
+                f"{res['iterations']} iterations, {res['wall_time_s']:.2f} s -> {res['file']}"
+            )
+        return 0
+
+    return cli.run_main("drag", body)
 
 
 if __name__ == "__main__":

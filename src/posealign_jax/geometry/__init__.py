@@ -1,13 +1,30 @@
-"""Geometry: mesh I/O and cleaning, differential operators, Poisson solves, quality metrics."""
+"""Geometry: mesh I/O and cleaning, differential operators, Poisson solves, quality metrics.
 
+Conventions: ``V`` (V, 3) vertices, ``F`` (F, 3) int faces; ``G`` the per-face gradient (3F × V, as ``igl.grad``),
+``M`` face areas, ``L = Gᵀ M G`` the positive semi-definite cotangent stiffness matrix.
+
+Public names, grouped:
+
+- Meshes (``_mesh.py``): ``Mesh``, ``MeshSource``, ``MeshError``, ``load_mesh``, ``mesh_from_arrays``, ``save_mesh``.
+- Operators (``_operators.py``): ``cotangent_laplacian``, ``cotangent_weights``, ``face_areas``, ``face_normals``,
+  ``gradient_operator``.
+- Poisson system and solves (``_poisson.py``): ``PoissonSystem``, ``poisson_system``, ``solve_poisson``,
+  ``vertices_from_laplacian``, ``vertices_from_jacobians``, ``laplacian_coordinates``, ``face_jacobians``,
+  ``jacobian_rhs``, ``BACKENDS``; the host solver and how it is called (benchmarks and probes time them):
+  ``HostCholesky``, ``host_call``, ``host_columns``, ``host_columns_pure_callback``, ``FAST_HOST_CALL``.
+- Quality metrics (``_quality.py``): ``angle_defect``, ``aspect_ratio``, ``gaussian_curvature_similarity``,
+  ``mean_aspect_ratio``, ``self_intersecting_faces``, ``self_intersection_ratio``; the self-intersection test's
+  broad and narrow phases ``candidate_pairs``, ``integer_shift``, ``triangles_meet``.
+"""
+
+from ._host_call import FAST_HOST_CALL, host_columns, host_columns_pure_callback
 from ._mesh import Mesh, MeshError, MeshSource, load_mesh, mesh_from_arrays, save_mesh
-
-__all__ = ["Mesh", "MeshError", "MeshSource", "load_mesh", "mesh_from_arrays", "save_mesh"]
 from ._operators import cotangent_laplacian, cotangent_weights, face_areas, face_normals, gradient_operator
 from ._poisson import (
     BACKENDS,
     PoissonSystem,
     face_jacobians,
+    host_call,
     jacobian_rhs,
     laplacian_coordinates,
     poisson_system,
@@ -15,23 +32,7 @@ from ._poisson import (
     vertices_from_jacobians,
     vertices_from_laplacian,
 )
-
-__all__ += [
-    "cotangent_laplacian",
-    "cotangent_weights",
-    "face_areas",
-    "face_normals",
-    "gradient_operator",
-    "BACKENDS",
-    "PoissonSystem",
-    "face_jacobians",
-    "jacobian_rhs",
-    "laplacian_coordinates",
-    "poisson_system",
-    "solve_poisson",
-    "vertices_from_jacobians",
-    "vertices_from_laplacian",
-]
+from ._poisson import _HostCholesky as HostCholesky
 from ._quality import (
     angle_defect,
     aspect_ratio,
@@ -40,12 +41,20 @@ from ._quality import (
     self_intersecting_faces,
     self_intersection_ratio,
 )
+from ._quality import _candidate_pairs as candidate_pairs
+from ._quality import _integer_shift as integer_shift
+from ._quality import _triangles_meet as triangles_meet
 
-__all__ += [
-    "angle_defect",
-    "aspect_ratio",
-    "gaussian_curvature_similarity",
-    "mean_aspect_ratio",
-    "self_intersecting_faces",
-    "self_intersection_ratio",
+__all__ = [
+    # meshes
+    "Mesh", "MeshError", "MeshSource", "load_mesh", "mesh_from_arrays", "save_mesh",
+    # operators
+    "cotangent_laplacian", "cotangent_weights", "face_areas", "face_normals", "gradient_operator",
+    # Poisson system and solves
+    "BACKENDS", "PoissonSystem", "face_jacobians", "jacobian_rhs", "laplacian_coordinates", "poisson_system",
+    "solve_poisson", "vertices_from_jacobians", "vertices_from_laplacian",
+    "FAST_HOST_CALL", "HostCholesky", "host_call", "host_columns", "host_columns_pure_callback",
+    # quality metrics
+    "angle_defect", "aspect_ratio", "gaussian_curvature_similarity", "mean_aspect_ratio", "self_intersecting_faces",
+    "self_intersection_ratio", "candidate_pairs", "integer_shift", "triangles_meet",
 ]

@@ -33,6 +33,7 @@ Backends (``backend=``):
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from functools import partial
 
@@ -223,10 +224,26 @@ def poisson_system(
 # --- the pinned solve K --------------------------------------------------------------------------
 
 
+#: How the host solve is called: ``[host_columns]`` unless :func:`host_call` swaps it (read at trace time).
+_HOST_CALL = [host_columns]
+
+
+@contextlib.contextmanager
+def host_call(fn):
+    """Within the block, the host solver is called through ``fn(solve, b)`` (e.g. ``host_columns_pure_callback``, the
+    fallback) instead of ``host_columns``; read at trace time, so it applies to functions traced inside the block."""
+    previous = _HOST_CALL[0]
+    _HOST_CALL[0] = fn
+    try:
+        yield
+    finally:
+        _HOST_CALL[0] = previous
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _host_pinned_solve(solver: _HostCholesky, b: Float[Array, "V k"]) -> Float[Array, "V k"]:
     """K b on the host: the pinned solve (b's pinned rows must already be zero); a vmap is one multi-RHS call."""
-    return host_columns(solver.solve, b)
+    return _HOST_CALL[0](solver.solve, b)
 
 
 def _host_pinned_solve_fwd(solver, b):

@@ -1,16 +1,39 @@
-"""posealign_jax.models"""
+"""Models: Flax ports of the networks a run uses, loading the same files as their PyTorch references.
 
-# CLIP, T5 encoder, tokenizers and the checkpoint reader (see _clip.py, _t5.py, _tokenizers.py, _checkpoint.py).
-from ._checkpoint import CheckpointError, check_state_dict, read_config, read_state_dict
-from ._clip import CLIP, CLIPConfig, CLIPTextConfig, CLIPVisionConfig, clip_from_config, load_clip, save_clip
-from ._t5 import T5Config, T5Encoder, load_t5, save_t5, t5_from_config
-from ._tokenizers import CLIPTokenizer, T5Tokenizer
+Public names, grouped:
 
-# LPIPS (AlexNet / VGG-16 trunk) for the evaluation, from user-supplied weights (see _lpips.py).
-from ._lpips import LPIPS, LPIPSWeightsError, load_lpips, lpips_distance
+- Checkpoints (``_checkpoint.py``): ``read_config``, ``read_state_dict``, ``check_state_dict``, ``read_safetensors``,
+  ``write_safetensors``, ``CheckpointError``.
+- CLIP (``_clip.py``, transformers' ``CLIPModel`` layout): ``CLIP``, ``CLIPConfig``, ``CLIPTextConfig``,
+  ``CLIPVisionConfig``, ``clip_from_config``, ``clip_config_from_dict``, ``clip_params_from_state_dict``, ``load_clip``,
+  ``save_clip``.
+- T5 encoder (``_t5.py``, transformers' ``T5EncoderModel``): ``T5Config``, ``T5Encoder``, ``T5EncoderModule``,
+  ``t5_from_config``, ``load_t5``, ``save_t5``.
+- Tokenizers (``_tokenizers.py``): ``CLIPTokenizer``, ``T5Tokenizer``, ``load_clip_tokenizer``, ``load_t5_tokenizer``,
+  ``clip_normalizer_and_pre_tokenizer``.
+- LPIPS (``_lpips.py``, AlexNet / VGG-16 trunk, from user-supplied weights): ``LPIPS``, ``LPIPSWeightsError``,
+  ``LPIPS_MIN_SIZE``, ``load_lpips``, ``lpips_distance``.
+- IF U-Net with reference-shared attention (``_unet.py``, ``_unet_blocks.py``, ``_unet_config.py``, ``_attention.py``):
+  ``UNet``, ``UNetConfig``, ``Reference``, ``Sharing``, ``unet_from_config``, ``unet_from_state_dict``,
+  ``unet_param_shapes``, ``unet_state_dict``, ``load_unet``, ``save_unet``.
+- The U-Net's 3×3 convolution by Winograd F(2,3) tiles (``_conv.py``; benchmarks and probes time them):
+  ``WinogradPlan``, ``winograd_plan``, ``banded_plan``, ``winograd_conv3x3``, ``winograd_input_tiles``,
+  ``winograd_output_tiles``, ``WINOGRAD_GG``, ``winograd_plan_rule`` (swaps the plan rule within a block).
+"""
 
-# IF U-Net with reference-shared attention (see _unet.py, _unet_blocks.py, _unet_config.py, _attention.py).
 from ._attention import Reference, Sharing
+from ._checkpoint import CheckpointError, check_state_dict, read_config, read_safetensors, read_state_dict, write_safetensors
+from ._clip import CLIP, CLIPConfig, CLIPTextConfig, CLIPVisionConfig, clip_config_from_dict, clip_from_config, load_clip, save_clip
+from ._clip import _params_from_state_dict as clip_params_from_state_dict
+from ._conv import _GG as WINOGRAD_GG
+from ._conv import WinogradPlan, banded_plan, winograd_conv3x3, winograd_plan
+from ._conv import plan_rule as winograd_plan_rule
+from ._conv import _input_tiles as winograd_input_tiles
+from ._conv import _output_tiles as winograd_output_tiles
+from ._lpips import LPIPS, LPIPSWeightsError, load_lpips, lpips_distance
+from ._lpips import MIN_SIZE as LPIPS_MIN_SIZE
+from ._t5 import T5Config, T5Encoder, T5EncoderModule, load_t5, save_t5, t5_from_config
+from ._tokenizers import CLIPTokenizer, T5Tokenizer, clip_normalizer_and_pre_tokenizer, load_clip_tokenizer, load_t5_tokenizer
 from ._unet import (
     UNet,
     UNetConfig,
@@ -23,36 +46,21 @@ from ._unet import (
 )
 
 __all__ = [
-    "CheckpointError",
-    "check_state_dict",
-    "read_config",
-    "read_state_dict",
-    "CLIP",
-    "CLIPConfig",
-    "CLIPTextConfig",
-    "CLIPVisionConfig",
-    "clip_from_config",
-    "load_clip",
-    "save_clip",
-    "T5Config",
-    "T5Encoder",
-    "load_t5",
-    "save_t5",
-    "t5_from_config",
-    "CLIPTokenizer",
-    "T5Tokenizer",
-    "LPIPS",
-    "LPIPSWeightsError",
-    "load_lpips",
-    "lpips_distance",
-    "Reference",
-    "Sharing",
-    "UNet",
-    "UNetConfig",
-    "load_unet",
-    "save_unet",
-    "unet_from_config",
-    "unet_from_state_dict",
-    "unet_param_shapes",
-    "unet_state_dict",
+    # checkpoints
+    "CheckpointError", "check_state_dict", "read_config", "read_safetensors", "read_state_dict", "write_safetensors",
+    # CLIP
+    "CLIP", "CLIPConfig", "CLIPTextConfig", "CLIPVisionConfig", "clip_config_from_dict", "clip_from_config",
+    "clip_params_from_state_dict", "load_clip", "save_clip",
+    # T5
+    "T5Config", "T5Encoder", "T5EncoderModule", "load_t5", "save_t5", "t5_from_config",
+    # tokenizers
+    "CLIPTokenizer", "T5Tokenizer", "clip_normalizer_and_pre_tokenizer", "load_clip_tokenizer", "load_t5_tokenizer",
+    # LPIPS
+    "LPIPS", "LPIPSWeightsError", "LPIPS_MIN_SIZE", "load_lpips", "lpips_distance",
+    # U-Net
+    "Reference", "Sharing", "UNet", "UNetConfig", "load_unet", "save_unet", "unet_from_config", "unet_from_state_dict",
+    "unet_param_shapes", "unet_state_dict",
+    # Winograd convolution
+    "WINOGRAD_GG", "WinogradPlan", "banded_plan", "winograd_conv3x3", "winograd_input_tiles", "winograd_output_tiles",
+    "winograd_plan", "winograd_plan_rule",
 ]

@@ -20,6 +20,7 @@ for the cross-correlation that deep-learning "convolution" is (``y_i = Σ_k d_{i
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import flax.linen as nn
@@ -80,6 +81,23 @@ def winograd_plan(shape: tuple[int, int, int, int], features: int, kernel: tuple
     if rows * row_bytes <= _MAX_UNBANDED_BYTES or 2 * weight_bytes > rows * row_bytes:
         return WinogradPlan(bands=1, band_rows=rows)
     return banded_plan(rows, row_bytes, _BAND_BYTES)
+
+
+#: The plan rule ``conv2d`` reads when it is traced: ``[winograd_plan]`` unless :func:`plan_rule` swaps it.
+_RULE = [winograd_plan]
+
+
+@contextlib.contextmanager
+def plan_rule(rule):
+    """Within the block, ``conv2d`` plans with ``rule(shape, features, kernel, dtype) -> WinogradPlan | None`` (None:
+    XLA's convolution) instead of :func:`winograd_plan`; read at trace time, so it applies to functions traced inside
+    the block (benchmarks compare plans this way)."""
+    previous = _RULE[0]
+    _RULE[0] = rule
+    try:
+        yield
+    finally:
+        _RULE[0] = previous
 
 
 def banded_plan(rows: int, row_bytes: int, band_bytes: int) -> WinogradPlan:
@@ -196,7 +214,7 @@ def conv2d(
         return jax.lax.conv_general_dilated(x, kernel, (1, 1), ((p, p), (p, p)),
                                             dimension_numbers=("NHWC", "HWIO", "NHWC"))
 
-    plan = winograd_plan(x.shape, kernel.shape[-1], (kh, kw), jnp.result_type(x, kernel))
+    plan = _RULE[0](x.shape, kernel.shape[-1], (kh, kw), jnp.result_type(x, kernel))
     if plan is None:
         return xla(x, kernel)
     if winograd is None:

@@ -1,10 +1,27 @@
-"""posealign_jax.pipeline"""
+"""The pipeline: PoseAlign's two stages over several prompts at once, the main job with its run folder, and drag.
 
-from ._drag import DragConfig, DragError, DragResult, drag
+Public names, grouped:
 
-__all__ = ["DragConfig", "DragError", "DragResult", "drag"]
+- The job (``_job.py``, ``_folder.py``, ``_inputs.py``): ``Job``, ``JobResult``, ``JobError``, ``run_job`` — a whole
+  run into a folder (resume, checkpoints, the OUT lock, failed prompts, outputs, metrics; a tiny bundle's
+  recommended settings applied); ``RECOMMENDED_SETTINGS``, ``resolve_config``; the default job's ``DEFAULT_PROMPTS``, ``DEFAULT_SPECIES``,
+  ``DEFAULT_POSE``, ``DEFAULT_FACES``; the folder's
+  names ``slugify``, ``prompt_slugs``, ``TOOL``, ``CONFIG``; models and meshes by spec ``load_models``,
+  ``load_tiny_spec``, ``load_clip_spec``, ``load_source``.
+- Configurations (``_config.py``): ``RunConfig``, ``StageConfig``, ``Stage1Config``, ``Stage2Config``, ``preset``,
+  ``PRESETS``, ``GUIDANCES``, ``REGULARIZERS``, ``REPRESENTATIONS``.
+- Models and prompts (``_priors.py``): ``Priors`` (``Priors.from_tiny``), ``load_priors``, ``PromptEmbeddings``,
+  ``embed_prompts``.
+- Stages in memory (``_run.py``, ``_stage.py``): ``run``, ``RunResult``, ``stage1``, ``stage2``, ``stage_key``,
+  ``run_stage``, ``StageResult``, ``StageState``, ``initial_state``, ``load_state``, ``save_state``, ``prompt_keys``,
+  ``delta_vertices``, ``HISTORY_COLUMNS``, ``PROMPT_AXIS``, ``initialize_distributed``; one jitted step as the loop
+  runs it (benchmarks time it): ``setup_stage``, ``plan_stage_raster``, ``StageShared``, ``stage_step``.
+- Pictures of a run (``_outputs.py``): ``grid_views``, ``loss_plot``, ``picture_radius``, ``picture_settings``,
+  ``render_grid``, ``turntable_gif``.
+- Drag (``_drag.py``, ``_drag_picture.py``): ``drag``, ``DragConfig``, ``DragResult``, ``DragError``,
+  ``drag_picture``, ``ADAM_LR``, ``ANCHOR_TOLERANCE``, ``HANDLE_TOLERANCE``.
+"""
 
-# Stage I / Stage II, multi-prompt (vmap) and sharded runs (see _config.py, _priors.py, _stage.py, _run.py).
 from ._config import (
     GUIDANCES,
     PRESETS,
@@ -16,6 +33,12 @@ from ._config import (
     StageConfig,
     preset,
 )
+from ._drag import ADAM_LR, ANCHOR_TOLERANCE, HANDLE_TOLERANCE, DragConfig, DragError, DragResult, drag
+from ._drag_picture import drag_picture
+from ._folder import CONFIG, TOOL, prompt_slugs, slugify
+from ._inputs import DEFAULT_FACES, DEFAULT_POSE, DEFAULT_SPECIES, JobError, load_clip_spec, load_models, load_source, load_tiny_spec
+from ._job import DEFAULT_PROMPTS, RECOMMENDED_SETTINGS, Job, JobResult, resolve_config, run_job
+from ._outputs import grid_views, loss_plot, picture_radius, picture_settings, render_grid, turntable_gif
 from ._priors import Priors, PromptEmbeddings, embed_prompts, load_priors
 from ._run import RunResult, run, stage1, stage2, stage_key
 from ._stage import (
@@ -23,6 +46,7 @@ from ._stage import (
     PROMPT_AXIS,
     StageResult,
     StageState,
+    delta_vertices,
     initial_state,
     initialize_distributed,
     load_state,
@@ -30,39 +54,26 @@ from ._stage import (
     run_stage,
     save_state,
 )
+from ._stage import _plan as plan_stage_raster
+from ._stage import _setup as setup_stage
+from ._stage import _Shared as StageShared
+from ._stage import _step as stage_step
 
-__all__ += [
-    "GUIDANCES",
-    "HISTORY_COLUMNS",
-    "PRESETS",
-    "PROMPT_AXIS",
-    "REGULARIZERS",
-    "REPRESENTATIONS",
-    "Priors",
-    "PromptEmbeddings",
-    "RunConfig",
-    "RunResult",
-    "Stage1Config",
-    "Stage2Config",
-    "StageConfig",
-    "StageResult",
-    "StageState",
-    "embed_prompts",
-    "initial_state",
-    "initialize_distributed",
-    "load_priors",
-    "load_state",
-    "preset",
-    "prompt_keys",
-    "run",
-    "run_stage",
-    "save_state",
-    "stage1",
-    "stage2",
-    "stage_key",
+__all__ = [
+    # the job
+    "CONFIG", "DEFAULT_FACES", "DEFAULT_POSE", "DEFAULT_PROMPTS", "DEFAULT_SPECIES", "RECOMMENDED_SETTINGS", "TOOL", "Job", "JobError", "JobResult", "load_clip_spec",
+    "load_models", "load_source", "load_tiny_spec", "prompt_slugs", "resolve_config", "run_job", "slugify",
+    # configurations
+    "GUIDANCES", "PRESETS", "REGULARIZERS", "REPRESENTATIONS", "RunConfig", "Stage1Config", "Stage2Config",
+    "StageConfig", "preset",
+    # models and prompts
+    "Priors", "PromptEmbeddings", "embed_prompts", "load_priors",
+    # stages in memory
+    "HISTORY_COLUMNS", "PROMPT_AXIS", "RunResult", "StageResult", "StageState", "delta_vertices", "initial_state",
+    "initialize_distributed", "load_state", "prompt_keys", "run", "run_stage", "save_state", "stage1", "stage2",
+    "stage_key", "StageShared", "plan_stage_raster", "setup_stage", "stage_step",
+    # pictures
+    "grid_views", "loss_plot", "picture_radius", "picture_settings", "render_grid", "turntable_gif",
+    # drag
+    "ADAM_LR", "ANCHOR_TOLERANCE", "HANDLE_TOLERANCE", "DragConfig", "DragError", "DragResult", "drag", "drag_picture",
 ]
-
-# Pictures of a run (see _outputs.py): the render grid, the turntable GIF and the loss curves, drawn with PIL.
-from ._outputs import grid_views, loss_plot, picture_radius, picture_settings, render_grid, turntable_gif
-
-__all__ += ["grid_views", "loss_plot", "picture_radius", "picture_settings", "render_grid", "turntable_gif"]

@@ -51,6 +51,15 @@ class Priors:
                 raise ValueError("Priors: the U-Net config has no sample_size; pass resolution=")
             object.__setattr__(self, "resolution", int(size))
 
+    @classmethod
+    def from_tiny(cls, tiny) -> Priors:
+        """The models of a tiny bundle (``priors.load(...)``, a :class:`~posealign_jax.priors.TinyPriors`): its U-Net,
+        schedule and CLIP, and its T5 wrapped so that every prompt is checked against the tiny world's species."""
+        from ..priors import CheckedTextEncoder
+
+        return cls(unet=tiny.unet, schedule=tiny.schedule, clip=tiny.clip, text_encoder=CheckedTextEncoder(tiny.text_encoder),
+                   resolution=tiny.resolution)
+
     def for_device(self) -> Priors:
         """The bundle as it enters ``jit``: no text encoder, no tokenizer (prompts are embedded beforehand)."""
         clip = None if self.clip is None else self.clip.replace(tokenizer=None)

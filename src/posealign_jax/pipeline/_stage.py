@@ -155,7 +155,7 @@ class StageResult:
 # --- the objective ---------------------------------------------------------------------------------------------------
 
 
-def _delta_vertices(system: PoissonSystem, kind: str, d: Array) -> Float[Array, "V 3"]:
+def delta_vertices(system: PoissonSystem, kind: str, d: Array) -> Float[Array, "V 3"]:
     """``S(d)``: the vertex change of a representation change d (the Poisson solve without re-centring)."""
     b = d if kind == "laplacian" else jacobian_rhs(system, d)
     return solve_poisson(system, b) - system.component_means.astype(b.dtype)[system.components]
@@ -179,7 +179,7 @@ def _regularizer(r: Array, config: StageConfig) -> Float[Array, ""]:
 
 def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, settings, resolution):
     k_cam, k_bg, k_guide = keys
-    V = local.V_init + _delta_vertices(shared.system, config.representation, r - local.r0)
+    V = local.V_init + delta_vertices(shared.system, config.representation, r - local.r0)
     cams, lights = sample_cameras(k_cam, config.views, config=config.camera)
     draw = partial(render, F=shared.F, cameras=cams, lights=lights, resolution=resolution, settings=settings, on_overflow="flag")
     emb, priors, sg = local.emb, shared.priors, jax.lax.stop_gradient
@@ -257,7 +257,7 @@ def _static_config(config: StageConfig) -> StageConfig:
 
 @partial(jax.jit, static_argnames=("kind",))
 def _deltas(params, r0, system, *, kind):
-    return jax.vmap(lambda r, r_0: _delta_vertices(system, kind, r - r_0))(params, r0)
+    return jax.vmap(lambda r, r_0: delta_vertices(system, kind, r - r_0))(params, r0)
 
 
 # --- set-up, placement and the host loop ---------------------------------------------------------------------------

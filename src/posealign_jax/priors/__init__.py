@@ -1,41 +1,68 @@
-"""posealign_jax.priors: the embedded tiny priors and the procedural creature world they learn from.
+"""Priors: the embedded tiny priors, the procedural creature world they learn from, and their training.
 
-Submodules (imported explicitly, so that importing this package stays light):
+Public names, grouped:
 
-- ``posealign_jax.priors.world``: creatures (``make_creature``, ``SPECIES``, ``POSES``), the
-  training-pose bias (``TRAINING_POSES``), captions (``captions_for``, ``parse_species``) and the
-  dataset splits (``DatasetSplit``, ``split_items``).
-- ``posealign_jax.priors.data``: seeded, resumable rendered datasets of the world (``DatasetConfig``,
-  ``generate``, ``load_dataset``), rendered by ``posealign_jax.render``.
-
-Loaded on first use (lazily):
-
-- ``load("tiny" | folder) -> TinyPriors``: the shipped tiny priors (U-Net + schedule, T5 + tokenizer, CLIP,
-  evaluator) through the same loaders as real snapshots; ``check_prompt`` rejects prompts outside their world.
-- ``Evaluator``, ``vote``, ``evaluate_meshes``: the evaluator and the multi-view vote of the metrics.
-- Training (``experiments/train_*.py``): ``priors._train_evaluator``, ``_train_clip``, ``_train_diffusion``.
+- The shipped bundle (``_bundle.py``): ``load`` (``"tiny"`` or a bundle folder → ``TinyPriors``: U-Net + schedule, T5
+  + tokenizer, CLIP, evaluator, recommended run settings, MANIFEST), ``TinyPriors``, ``TrialPriorsWarning``,
+  ``check_prompt`` (prompts outside the world's species are refused), ``CheckedTextEncoder``, ``bundle_root``,
+  ``MANIFEST``, ``save_bundle``, ``write_manifest``.
+- The evaluator (``_evaluator.py``; metrics only, never optimised against): ``Evaluator``, ``EvaluatorConfig``,
+  ``EvaluatorNet``, ``init_evaluator``, ``load_evaluator``, ``save_evaluator``, ``classify``, ``vote``,
+  ``evaluate_meshes``.
+- The world (submodules): ``world`` — creatures (``make_creature``, ``SPECIES``, ``POSES``), the training-pose bias
+  (``TRAINING_POSES``), captions (``captions_for``, ``parse_species``), dataset splits (``DatasetSplit``,
+  ``split_items``); ``data`` — seeded, resumable rendered datasets (``DatasetConfig``, ``generate``, ``load_dataset``).
+- Training and measuring (``experiments/train_*.py``, ``make_datasets.py``, ``eval_priors.py`` call these):
+  ``DatasetsConfig``, ``make_datasets``; ``EvaluatorTrainConfig``, ``train_evaluator``; ``ClipTrainConfig``,
+  ``train_clip``; ``DiffusionTrainConfig``, ``train_diffusion``, ``ddpm_step``; ``EvalPriorsConfig``, ``eval_priors``,
+  ``if_sample_metrics``, ``prompt_for``.
 """
 
-_LAZY = {
-    "load": "_bundle",
-    "TinyPriors": "_bundle",
-    "TrialPriorsWarning": "_bundle",
-    "check_prompt": "_bundle",
-    "save_bundle": "_bundle",
-    "Evaluator": "_evaluator",
-    "EvaluatorConfig": "_evaluator",
-    "vote": "_evaluator",
-    "evaluate_meshes": "_evaluator",
-    "load_evaluator": "_evaluator",
-    "save_evaluator": "_evaluator",
-}
+from . import data, world
+from ._bundle import (
+    MANIFEST,
+    CheckedTextEncoder,
+    TinyPriors,
+    TrialPriorsWarning,
+    bundle_root,
+    check_prompt,
+    load,
+    save_bundle,
+    write_manifest,
+)
+from ._datasets import DatasetsConfig
+from ._datasets import run as make_datasets
+from ._eval_priors import EvalPriorsConfig, if_sample_metrics, prompt_for
+from ._eval_priors import run as eval_priors
+from ._evaluator import (
+    Evaluator,
+    EvaluatorConfig,
+    EvaluatorNet,
+    classify,
+    evaluate_meshes,
+    init_evaluator,
+    load_evaluator,
+    save_evaluator,
+    vote,
+)
+from ._train_clip import ClipTrainConfig
+from ._train_clip import run as train_clip
+from ._train_diffusion import DiffusionTrainConfig, ddpm_step
+from ._train_diffusion import run as train_diffusion
+from ._train_evaluator import EvaluatorTrainConfig
+from ._train_evaluator import run as train_evaluator
 
-__all__ = sorted(_LAZY)
-
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__all__ = [
+    # the shipped bundle
+    "MANIFEST", "CheckedTextEncoder", "TinyPriors", "TrialPriorsWarning", "bundle_root", "check_prompt", "load",
+    "save_bundle", "write_manifest",
+    # the evaluator
+    "Evaluator", "EvaluatorConfig", "EvaluatorNet", "classify", "evaluate_meshes", "init_evaluator", "load_evaluator",
+    "save_evaluator", "vote",
+    # the world
+    "data", "world",
+    # training and measuring
+    "ClipTrainConfig", "DatasetsConfig", "DiffusionTrainConfig", "EvalPriorsConfig", "EvaluatorTrainConfig", "ddpm_step",
+    "eval_priors", "if_sample_metrics", "make_datasets", "prompt_for", "train_clip", "train_diffusion",
+    "train_evaluator",
+]

@@ -18,7 +18,6 @@ it too; :func:`load` uses the same loaders (``load_unet``, ``load_schedule``, ``
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 import warnings
@@ -28,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from .._io import sha256
 from . import world
 from ._vocab import PROMPT_SUFFIX
 
@@ -110,18 +110,6 @@ class TinyPriors:
         """The species of each prompt; ValueError listing the known species for a prompt outside the vocabulary."""
         return tuple(check_prompt(p) for p in prompts)
 
-    def as_priors(self):
-        """A ``pipeline.Priors`` bundle (its text encoder checks every prompt against the tiny vocabulary)."""
-        from ..pipeline import Priors
-
-        return Priors(unet=self.unet, schedule=self.schedule, clip=self.clip,
-                      text_encoder=CheckedTextEncoder(self.text_encoder), resolution=self.resolution)
-
-
-def sha256(path: Path) -> str:
-    """Hex sha256 of a file."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
 
 def bundle_files(root: Path) -> list[str]:
     """Every file of a bundle except the MANIFEST, relative and sorted."""
@@ -131,7 +119,7 @@ def bundle_files(root: Path) -> list[str]:
 def write_manifest(root: str | os.PathLike, *, status: str, metrics: Mapping[str, Any], training: Mapping[str, Any],
                    data: Mapping[str, Any], recommended: Mapping[str, Any], notes: Sequence[str] = ()) -> Path:
     """Write ``MANIFEST.json`` (sha256 of every file, commands, seeds, metrics, status "trained" or "trial")."""
-    from ._cli import to_jsonable, write_json
+    from .._io import jsonable as to_jsonable, write_json
 
     if status not in ("trained", "trial", "random"):
         raise ValueError(f"write_manifest: status must be 'trained', 'trial' or 'random', got {status!r}")
@@ -151,6 +139,14 @@ def write_manifest(root: str | os.PathLike, *, status: str, metrics: Mapping[str
         "training_poses": {k: list(v) for k, v in world.TRAINING_POSES.items()},
     }
     return write_json(root / MANIFEST, manifest)
+
+
+def bundle_root(spec: str | os.PathLike) -> Path | None:
+    """The tiny bundle folder a spec names: ``"tiny"`` (the shipped bundle's folder, whether or not it is there) or
+    a folder holding a MANIFEST.json; None for any other spec (e.g. a diffusers or transformers snapshot)."""
+    if spec == "tiny":
+        return SHIPPED / "tiny"
+    return Path(spec) if (Path(spec) / MANIFEST).is_file() else None
 
 
 def _resolve(name_or_path: str | os.PathLike) -> Path:

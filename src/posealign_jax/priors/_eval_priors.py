@@ -24,7 +24,7 @@ import numpy as np
 
 from .._types import Array, Float, Int
 from . import world
-from ._cli import write_json
+from .._io import write_json
 from ._vocab import PROMPT_SUFFIX
 
 THRESHOLDS = {

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._types import Array, Float, Int
-from ..models._checkpoint import read_safetensors, write_safetensors
+from ..models import read_safetensors, write_safetensors
 from . import world
 
 WEIGHTS = "model.safetensors"

@@ -25,9 +25,9 @@ import numpy as np
 
 from .._types import Array, Float
 from ..models import CLIP, CLIPConfig, CLIPTextConfig, CLIPTokenizer, CLIPVisionConfig, clip_from_config, load_clip, save_clip
-from ..models._tokenizers import load_clip_tokenizer
+from ..models import load_clip_tokenizer
 from . import world
-from ._cli import write_json
+from .._io import write_json
 from ._training import (CHECKPOINT, adamw, augment, balanced_indices, batch_indices, init_state, make_train_step, params_like,
                         train_loop, warm_start_params)
 from ._vocab import build_clip_tokenizer

@@ -27,8 +27,8 @@ import numpy as np
 from .._types import Array, Float
 from ..guidance import NoiseSchedule, limit_x0, schedule_from_config
 from ..models import T5Config, T5Encoder, UNet, UNetConfig, save_t5, save_unet, t5_from_config, unet_from_config
-from ..models._t5 import T5EncoderModule
-from ._cli import write_json
+from ..models import T5EncoderModule
+from .._io import write_json
 from ._training import (
     CHECKPOINT,
     TrainState,

@@ -14,7 +14,7 @@ import numpy as np
 import optax
 
 from .._types import Array
-from ._cli import write_json
+from .._io import write_json
 from ._evaluator import Evaluator, EvaluatorConfig, EvaluatorNet, classify, init_evaluator, save_evaluator, vote
 from ._training import adamw, augment, batch_indices, init_state, make_train_step, train_loop
 

@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._types import Array, Float, Int
-from ._cli import to_jsonable, write_json
+from .._io import jsonable, write_json
 
 CHECKPOINT = "checkpoint"
 
@@ -167,7 +167,7 @@ def train_loop(
     """
     out = Path(out_dir)
     ckpt = out / CHECKPOINT
-    fp = json.loads(json.dumps(to_jsonable(fingerprint)))
+    fp = json.loads(json.dumps(jsonable(fingerprint)))
     history: list[dict] = []
     if resume:
         state, meta = load_checkpoint(ckpt, state)

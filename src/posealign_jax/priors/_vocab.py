@@ -35,7 +35,7 @@ def train_bpe(corpus: Sequence[str], *, max_merges: int | None = None) -> tuple[
     """
     from tokenizers import pre_tokenizers
 
-    from ..models._tokenizers import clip_normalizer_and_pre_tokenizer
+    from ..models import clip_normalizer_and_pre_tokenizer
 
     norm, pre = clip_normalizer_and_pre_tokenizer()  # exactly what CLIPTokenizer encodes with
     alphabet = sorted(pre_tokenizers.ByteLevel.alphabet())

@@ -19,13 +19,13 @@ change no pixel) and the rasteriser's buffers are planned once per dataset.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 from pathlib import Path
 
 import numpy as np
 
+from .._io import sha256
 from . import world
 
 # Padded sizes (marching-cubes meshes of ≤ 8k faces have ≤ 4k + 2 vertices).
@@ -182,10 +182,6 @@ def _config_json(config: DatasetConfig) -> dict:
     return d
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
 def generate(config: DatasetConfig, out_dir: str | os.PathLike, *, progress: bool = True) -> list[Path]:
     """Render the dataset into ``out_dir`` (shards ``shard_00000.npz``, … and ``dataset.json``).
 
@@ -251,7 +247,7 @@ def generate(config: DatasetConfig, out_dir: str | os.PathLike, *, progress: boo
         elif bar is not None:
             bar.update(len(chunk))
         paths.append(path)
-        meta["shards"].append({"file": path.name, "n_items": len(chunk), "sha256": _sha256(path)})
+        meta["shards"].append({"file": path.name, "n_items": len(chunk), "sha256": sha256(path)})
         meta_path.write_text(json.dumps(meta, indent=1))
     if bar is not None:
         bar.close()
@@ -267,7 +263,7 @@ def load_dataset(out_dir: str | os.PathLike) -> dict[str, np.ndarray]:
     parts = []
     for shard in meta["shards"]:
         path = out / shard["file"]
-        if _sha256(path) != shard["sha256"]:
+        if sha256(path) != shard["sha256"]:
             raise ValueError(f"{path}: sha256 does not match dataset.json")
         with np.load(path) as z:
             parts.append({k: z[k] for k in z.files})

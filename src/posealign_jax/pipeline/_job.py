@@ -1,0 +1,608 @@
+"""The main job as a library call: ``run_job(Job(...), out_dir)`` loads, optimises, checkpoints and writes a run folder.
+
+``python -m posealign_jax.run`` is a parser over this module: a job run from Python and one run from the command line
+with the same settings write the same folder and the same meshes.
+
+Settings are resolved in this order: the preset (the paper's values, ``PRESETS``), then the tiny bundle's
+``recommended`` run settings (MANIFEST.json; :data:`RECOMMENDED_SETTINGS` maps its keys onto stage fields) when a
+tiny bundle is in use, then the :class:`Job`'s own values (None = not given). config.json's ``value_origin`` says
+which of the three set each value.
+
+The run folder (see ``_folder.py`` for its policy)::
+
+    OUT/config.json                  resolved settings, prompts, seed, models, versions; status
+    OUT/source.obj                   the source as loaded (the layout every mesh.obj has)
+    OUT/checkpoints/stage{1,2}.npz   optimisation states (``resume=True`` continues from them)
+    OUT/<prompt slug>/mesh.obj       the final mesh: the source's faces and UVs, in its original frame
+                      stage1.obj     the mesh after Stage I (presets with a Stage I)
+                      renders.png    source | Stage I | final from four fixed views
+                      turntable.gif  the final mesh turning about the vertical axis
+                      loss.png       per-step losses of both stages
+                      metrics.json   ``metrics.compute_metrics`` against the source, steps, wall time, failures
+                      config.json    the prompt, its index and keys, and the resolved settings
+
+config.json's ``status`` is ``running``, then ``done``, ``failed`` (a non-finite stop or an error), ``stopped``
+(``stop_after``) or ``interrupted`` (Ctrl-C). A prompt whose stage meets a non-finite value stops there: its last
+good mesh is written and the others go on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import metrics as _metrics
+from .. import priors as tiny_priors
+from .._io import jsonable, write_json
+from ._config import PRESETS, RunConfig, preset
+from ._folder import CHECKPOINTS, CONFIG, LOCK, SOURCE, TOOL, claim_out, inspect_out, prompt_slugs
+from ._inputs import JobError, check_prompt_lengths, check_prompts, load_models, load_source, load_tiny_spec, needs
+from ._priors import PromptEmbeddings, embed_prompts
+
+FORMAT = 1
+DEFAULT_PROMPTS = ("a giraffe", "a horse", "a pig")
+STAGE_NAMES = {1: "Stage I", 2: "Stage II"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Job:
+    """One run: a source mesh, its prompts, the preset, the models, and the settings that replace the preset's.
+
+    Every setting left at None takes the tiny bundle's recommendation when a tiny bundle is in use, else the
+    preset's value. The field names follow the command line's flags (``stage2_lr`` is ``--stage2-lr``).
+
+    Attributes:
+      mesh: the source mesh file (OBJ, PLY, OFF, STL, GLB); None = the embedded sitting teddy bear (~2,500 faces).
+      prompts: the target prompts (one vmapped run). preset: a name of ``PRESETS``.
+      model: the diffusion prior: ``"tiny"`` (the shipped tiny priors), a tiny bundle folder, or a local
+        DeepFloyd-IF pipeline root. clip: CLIP of the Stage I loss: ``"tiny"`` (the tiny bundle's: ``model``'s when
+        it is one, else the shipped one), a tiny bundle folder, or a transformers CLIP snapshot folder.
+      seed: prompt i of stage n uses ``fold_in(fold_in(PRNGKey(seed), n), i)``. up: the mesh file's up axis.
+      stage1_steps, stage2_steps: Adam steps. views: cameras per step (both stages). resolution: render size.
+      guidance_scale, t_range, reference_ratio, sharing_bias: the SDS stages' CFG scale, timestep fractions
+        (lo, hi), reference noise ratio and log-bias on the reference's keys.
+      stage2_lr, regularizer_weight, rotation_weight: Stage II's learning rate and regulariser weights.
+      devices: shard the prompts over this many devices, or ``"all"``; None = one device.
+      checkpoint_every: write OUT/checkpoints every N steps (and at each stage's end).
+      picture_size, turntable_frames: pixels per view of renders.png/turntable.gif, and the GIF's frames.
+      score_views, evaluator_views: views of the CLIP score and of the tiny evaluator in metrics.json (0 skips).
+    """
+
+    mesh: str | os.PathLike | None = None
+    prompts: Sequence[str] = DEFAULT_PROMPTS
+    preset: str = "posealign"
+    model: str = "tiny"
+    clip: str = "tiny"
+    seed: int = 0
+    up: str | None = None
+    stage1_steps: int | None = None
+    stage2_steps: int | None = None
+    views: int | None = None
+    resolution: int | None = None
+    guidance_scale: float | None = None
+    t_range: tuple[float, float] | None = None
+    reference_ratio: float | None = None
+    sharing_bias: float | None = None
+    stage2_lr: float | None = None
+    regularizer_weight: float | None = None
+    rotation_weight: float | None = None
+    devices: int | str | None = None
+    checkpoint_every: int = 25
+    picture_size: int = 192
+    turntable_frames: int = 16
+    score_views: int = _metrics.CLIP_SCORE_VIEWS
+    evaluator_views: int = _metrics.EVALUATOR_VIEWS
+
+    def __post_init__(self):
+        object.__setattr__(self, "prompts", tuple(self.prompts))
+        object.__setattr__(self, "model", str(self.model))
+        object.__setattr__(self, "clip", str(self.clip))
+
+
+@dataclasses.dataclass(frozen=True)
+class JobResult:
+    """What a job did.
+
+    Attributes:
+      out: its folder. status: ``"done"``, ``"failed"`` (a prompt stopped on a non-finite value) or ``"stopped"``.
+      config: the resolved ``RunConfig``. metrics: per prompt, its metrics.json (empty when stopped).
+      failures: one line per prompt stage that stopped on a non-finite value. stopped_after: ``stop_after`` if it
+      stopped the job. vertices: (P, V, 3) the final meshes in the source's normalised frame (None when stopped).
+    """
+
+    out: Path
+    status: str
+    config: RunConfig
+    metrics: list
+    failures: list
+    stopped_after: int | None = None
+    vertices: np.ndarray | None = None
+
+
+#: How a tiny bundle's ``recommended`` run settings map onto the stages: (Job field, MANIFEST key, stages, stage
+#: field, when it applies). ``applies``: "always", "diffusion" (SDS stages; ignored elsewhere), "regularizer" /
+#: "jacobian" (Stage II with a Jacobian regulariser / Jacobians; a Job value elsewhere is refused). A new key is
+#: one row here.
+RECOMMENDED_SETTINGS = (
+    ("stage1_steps", "stage1_steps", (1,), "steps", "always"),
+    ("stage2_steps", "stage2_steps", (2,), "steps", "always"),
+    ("views", "stage1_views", (1,), "views", "always"),
+    ("views", "stage2_views", (2,), "views", "always"),
+    ("resolution", "resolution", (1, 2), "resolution", "always"),
+    ("guidance_scale", "guidance_scale", (1, 2), "guidance_scale", "diffusion"),
+    ("t_range", "t_range", (1, 2), "t_range", "diffusion"),
+    ("reference_ratio", "reference_ratio", (1, 2), "reference_ratio", "diffusion"),
+    ("sharing_bias", "sharing_log_bias", (1, 2), "sharing.log_bias", "diffusion"),
+    ("stage2_lr", "stage2_learning_rate", (2,), "learning_rate", "always"),
+    ("regularizer_weight", "regularizer_weight", (2,), "regularizer_weight", "regularizer"),
+    ("rotation_weight", "rotation_weight", (2,), "rotation_weight", "jacobian"),
+)
+RECOMMENDED_KEYS = tuple(dict.fromkeys(row[1] for row in RECOMMENDED_SETTINGS))
+_APPLIES = {
+    "always": lambda st: True,
+    "diffusion": lambda st: st.uses_diffusion,
+    "regularizer": lambda st: st.regularizer != "none",
+    "jacobian": lambda st: st.representation == "jacobian",
+}
+_REFUSED = {
+    "regularizer": "--regularizer-weight: preset {preset!r} has no Jacobian regulariser",
+    "jacobian": "--rotation-weight: preset {preset!r} optimises no Jacobians in Stage II",
+}
+
+
+def _stage_field(stage, field: str) -> Any:
+    """The stage config's value of a row's ``field`` (dotted: a field of a field)."""
+    for part in field.split("."):
+        stage = getattr(stage, part)
+    return stage
+
+
+def _stage_value(field: str, value: Any, stage) -> tuple[str, Any]:
+    """(the stage's field to replace, its value) for a row's ``field`` (``sharing.log_bias`` replaces ``sharing``)."""
+    if field == "sharing.log_bias":
+        return "sharing", dataclasses.replace(stage.sharing, log_bias=float(value))
+    if field == "t_range":
+        return field, tuple(float(x) for x in value)
+    return field, value
+
+
+def resolve_config(job: Job, recommended: dict[str, Any]) -> tuple[RunConfig, dict[str, str], list[str]]:
+    """(RunConfig, where each value came from, unused recommendations): preset < the bundle's recommendations < job."""
+    base = preset(job.preset)
+    origin: dict[str, str] = {}
+    stages = {}
+    for n in (1, 2):
+        st = getattr(base, f"stage{n}")
+        if st is None:
+            if getattr(job, f"stage{n}_steps") is not None:
+                raise JobError(f"--stage{n}-steps: preset {job.preset!r} has no {STAGE_NAMES[n]}")
+            continue
+        changes = {}
+        for attr, key, which, field, applies in RECOMMENDED_SETTINGS:
+            if n not in which:
+                continue
+            given = getattr(job, attr)
+            if not _APPLIES[applies](st):
+                if given is not None and applies in _REFUSED:
+                    raise JobError(_REFUSED[applies].format(preset=job.preset))
+                continue
+            name = f"stage{n}.{field}"
+            if given is not None:
+                origin[name], value = "flag", given
+            elif recommended.get(key) is not None:
+                origin[name], value = "recommended", recommended[key]
+            else:
+                origin[name], value = "preset", _stage_field(st, field)
+            target, value = _stage_value(field, value, st)
+            changes[target] = value
+        try:
+            stages[n] = dataclasses.replace(st, **changes)
+        except ValueError as err:
+            where = "the tiny bundle's recommended settings (MANIFEST.json)" if "recommended" in origin.values() else "the flags"
+            raise JobError(f"{err} (from {where})") from None
+    config = dataclasses.replace(base, stage1=stages.get(1), stage2=stages[2], seed=job.seed)
+    unused = sorted(k for k in recommended if k not in RECOMMENDED_KEYS)
+    return config, origin, unused
+
+
+def _finite(x: float, ok) -> bool:
+    return bool(np.isfinite(x) and ok(x))
+
+
+def check_job(job: Job) -> None:
+    """The job's own values are in range (JobError naming the flag otherwise); done before OUT is touched."""
+    if job.preset not in PRESETS:
+        raise JobError(f"preset {job.preset!r} is not one of {', '.join(PRESETS)}")
+    for name in ("stage1_steps", "stage2_steps"):
+        v = getattr(job, name)
+        if v is not None and v < 0:
+            raise JobError(f"--{name.replace('_', '-')} {v}: give a non-negative number of steps")
+    for name in ("views", "resolution"):
+        v = getattr(job, name)
+        if v is not None and v < 1:
+            raise JobError(f"--{name} {v}: give a positive integer")
+    if job.checkpoint_every < 0 or job.score_views < 0 or job.evaluator_views < 0:
+        raise JobError("--checkpoint-every, --score-views and --evaluator-views must be non-negative")
+    if job.picture_size < 16 or job.turntable_frames < 1:
+        raise JobError("--picture-size must be at least 16 and --turntable-frames at least 1")
+    positive, non_negative = (lambda x: x > 0), (lambda x: x >= 0)
+    checks = (("guidance_scale", "--guidance-scale", positive, "a positive number"),
+              ("stage2_lr", "--stage2-lr", positive, "a positive number"),
+              ("regularizer_weight", "--regularizer-weight", non_negative, "a non-negative number"),
+              ("rotation_weight", "--rotation-weight", non_negative, "a non-negative number"),
+              ("sharing_bias", "--sharing-bias", lambda x: True, "a finite number"))
+    for attr, flag, ok, what in checks:
+        v = getattr(job, attr)
+        if v is not None and not _finite(v, ok):
+            raise JobError(f"{flag} {v}: give {what}")
+    if job.reference_ratio is not None and not 0.0 <= job.reference_ratio <= 1.0:
+        raise JobError(f"--reference-ratio {job.reference_ratio}: give a number in [0, 1]")
+    if job.t_range is not None and not (len(job.t_range) == 2 and 0.0 <= job.t_range[0] <= job.t_range[1] <= 1.0):
+        raise JobError(f"--t-range {job.t_range}: need 0 <= LO <= HI <= 1")
+
+
+def _devices(spec: int | str | None):
+    if spec is None or spec == "all":
+        return spec
+    import jax
+
+    text = str(spec)
+    if not text.isdigit() or int(text) < 1:
+        raise JobError(f"--devices {spec!r}: give a positive number of devices or 'all'")
+    if int(text) > jax.device_count():
+        raise JobError(f"--devices {spec}: only {jax.device_count()} device(s) are available")
+    return int(text)
+
+
+def versions() -> dict[str, Any]:
+    """Python, package and device versions of this process."""
+    from importlib import metadata
+
+    import jax
+
+    from .. import __version__
+
+    out: dict[str, Any] = {"python": platform.python_version(), "posealign_jax": __version__}
+    for pkg in ("jax", "jaxlib", "flax", "optax", "numpy", "scipy", "trimesh", "pillow"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    out["devices"] = [d.device_kind for d in jax.devices()]
+    return out
+
+
+def _poisson_system(mesh, systems: dict | None):
+    """The mesh's Poisson system, reused from ``systems`` (a caller-owned dict keyed by the mesh's bytes) when given.
+
+    Jitted steps treat the host factorisation as static (hashed by identity), so callers that run several jobs on one
+    mesh in one process (the tests) pass the same dict to compile each stage once.
+    """
+    from ..geometry import poisson_system
+
+    V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
+    if systems is None:
+        return poisson_system(V, F)
+    key = hashlib.sha256(V.tobytes() + F.tobytes()).hexdigest()
+    if key not in systems:
+        systems[key] = poisson_system(V, F)
+    return systems[key]
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def run_job(job: Job, out_dir: str | os.PathLike, *, resume: bool = False, overwrite: bool = False, progress: bool = False,
+            log: Callable[[str], None] | None = None, command: Sequence[str] | None = None, systems: dict | None = None,
+            stop_after: int | None = None) -> JobResult:
+    """Run ``job`` into the folder ``out_dir``: Stage I (if the preset has one), then Stage II, every prompt in one vmap;
+    then each prompt's meshes, pictures and metrics (the folder is described in this module's docstring).
+
+    Args:
+      job: what to run. out_dir: its folder; an existing non-empty one is refused unless ``resume`` (continue a run of
+        the same settings from its checkpoints) or ``overwrite`` (replace a folder a run wrote).
+      progress: show progress bars on stderr. log: called with a line for each note to the user (resuming...).
+      command: the command line recorded in config.json. systems: a dict in which Poisson systems are kept between
+        jobs on one mesh in one process (each stage then compiles once). stop_after: end the job (status "stopped")
+        after this many steps of both stages together, as an interruption would.
+
+    Returns:
+      a :class:`JobResult`; a prompt that stopped on a non-finite value is in ``failures`` (status "failed").
+
+    Raises:
+      JobError: bad input (a setting, the mesh, a model, a prompt, the folder), before any optimisation; nothing is
+        written unless the folder was claimed. An error or Ctrl-C after config.json says "running" marks it
+        "failed" or "interrupted" before it propagates. OUT/.lock is released whatever happens.
+    """
+    t_start = time.perf_counter()
+    check_job(job)
+    out = Path(out_dir)
+    claim = claim_out(out)
+    written: dict[str, Any] = {}
+    try:
+        return _run_job(job, out, resume=resume, overwrite=overwrite, progress=progress, log=log or (lambda line: None),
+                        command=command, systems=systems, stop_after=stop_after, t_start=t_start, written=written)
+    except BaseException as exc:
+        if "run_doc" in written:
+            _mark_ended(out, written["run_doc"], exc)
+        raise
+    finally:
+        claim.release()
+
+
+def _mark_ended(out: Path, run_doc: dict[str, Any], exc: BaseException) -> None:
+    """Record in OUT/config.json that the run ended early: "interrupted" after Ctrl-C, else "failed" with the error."""
+    interrupted = isinstance(exc, KeyboardInterrupt)
+    error = "interrupted" if interrupted else (str(exc) if isinstance(exc, JobError) else f"{type(exc).__name__}: {exc}")
+    run_doc.update(status="interrupted" if interrupted else "failed", error=error.splitlines()[0] if error else type(exc).__name__,
+                   finished=_now())
+    try:
+        write_json(out / CONFIG, run_doc)
+    except OSError:
+        pass  # the original error matters more than the status
+
+
+def _clear(out: Path) -> None:
+    """Remove everything in ``out`` but this run's lock."""
+    for item in out.iterdir():
+        if item.name == LOCK:
+            continue
+        if item.is_dir() and not item.is_symlink():
+            shutil.rmtree(item)
+        else:
+            item.unlink()
+
+
+def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bool, log, command, systems, stop_after,
+             t_start: float, written: dict[str, Any]) -> JobResult:
+    """The job in a claimed OUT; ``written["run_doc"]`` is set once OUT/config.json says "running"."""
+    prompts = list(job.prompts)
+    mode, previous = inspect_out(out, overwrite=overwrite, resume=resume)
+    base = preset(job.preset)
+    if base.stage1 is None and job.stage1_steps is not None:
+        raise JobError(f"--stage1-steps: preset {job.preset!r} has no Stage I")
+    need_diffusion, need_clip = needs(base)
+    bundle_root = tiny_priors.bundle_root
+    tiny_used = (need_diffusion and bundle_root(job.model) is not None) or (
+        need_clip and (job.clip == "tiny" or bundle_root(job.clip) is not None))
+    check_prompts(prompts, tiny=tiny_used)
+    devices = _devices(job.devices)
+    uses_shipped = (need_diffusion and job.model == "tiny") or (
+        need_clip and job.clip == "tiny" and (job.model == "tiny" or bundle_root(job.model) is None))
+    if uses_shipped and not (bundle_root("tiny") / tiny_priors.MANIFEST).is_file():
+        load_tiny_spec("tiny", what="--model" if job.model == "tiny" else "--clip")  # raises the loader's message, early
+    mesh, mesh_desc = load_source(job.mesh, job.up)
+    models = load_models(job.model, job.clip, need_diffusion=need_diffusion, need_clip=need_clip, score=job.score_views > 0)
+    recommended = dict(models.tiny.recommended) if models.tiny is not None else {}
+    config, origin, unused = resolve_config(job, recommended)
+    check_prompt_lengths(prompts, models.priors, config=config, score_clip=models.score_clip)
+    try:
+        emb = embed_prompts(models.priors, prompts, config=config)
+    except ValueError as err:
+        raise JobError(str(err)) from None
+    slugs = prompt_slugs(prompts)
+    settings_doc = {
+        "format": FORMAT,
+        "preset": job.preset,
+        "prompts": list(prompts),
+        "seed": job.seed,
+        "mesh": {k: v for k, v in mesh_desc.items() if k in ("path", "sha256", "default", "up")},
+        "models": {k: models.description[k] for k in ("diffusion", "clip")},
+        "run_config": dataclasses.asdict(config),
+    }
+    fingerprint = hashlib.sha256(json.dumps(jsonable(settings_doc), sort_keys=True).encode()).hexdigest()
+    if mode == "resume" and previous.get("fingerprint") != fingerprint:
+        old = previous.get("settings", {})
+        differ = [k for k in settings_doc if jsonable(settings_doc[k]) != old.get(k)] or ["format"]
+        raise JobError(f"--resume: {out} was run with other settings ({', '.join(differ)} differ); use the same flags, "
+                       "or --overwrite to start again")
+    if mode == "replace":
+        _clear(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / CHECKPOINTS).mkdir(exist_ok=True)
+    run_doc = {
+        "tool": TOOL,
+        "status": "running",
+        "fingerprint": fingerprint,
+        "settings": jsonable(settings_doc),
+        "prompts": [{"text": p, "slug": s, "index": i} for i, (p, s) in enumerate(zip(prompts, slugs))],
+        "mesh": mesh_desc,
+        "models": models.description,
+        "value_origin": origin,
+        "recommended": recommended,
+        "recommended_unused": unused,
+        "options": {"devices": job.devices, "checkpoint_every": job.checkpoint_every, "picture_size": job.picture_size,
+                    "turntable_frames": job.turntable_frames, "score_views": job.score_views,
+                    "evaluator_views": job.evaluator_views},
+        "command": None if command is None else list(command),
+        "resumed": mode == "resume",
+        "started": _now(),
+        "versions": versions(),
+    }
+    write_json(out / CONFIG, run_doc)
+    written["run_doc"] = run_doc
+    from ..geometry import save_mesh
+
+    save_mesh(out / SOURCE, mesh, overwrite=True)
+    if mode == "resume":
+        log(f"resuming {out} from {out / CHECKPOINTS}")
+    elif resume:
+        log(f"nothing to resume in {out}: starting the run")
+
+    def stopped() -> JobResult:
+        run_doc.update(status="stopped", stopped_after=stop_after)
+        write_json(out / CONFIG, run_doc)
+        return JobResult(out=out, status="stopped", config=config, metrics=[], failures=[], stopped_after=stop_after)
+
+    system = _poisson_system(mesh, systems)
+    V0 = np.broadcast_to(np.asarray(mesh.vertices, np.float64), (len(prompts), mesh.n_vertices, 3)).copy()
+    common = dict(seed=config.seed, system=system, out=out, resume=mode == "resume", checkpoint_every=job.checkpoint_every,
+                  devices=devices, progress=progress)
+    remaining = stop_after
+    everyone = list(range(len(prompts)))
+    s1 = None
+    if config.stage1 is not None:
+        s1 = run_one_stage(1, mesh, models.priors, emb, everyone, V0, config=config.stage1, stop_after=remaining, **common)
+        if s1.stopped:
+            return stopped()
+        remaining = None if remaining is None else remaining - config.stage1.steps
+    init = V0 if s1 is None else s1.vertices
+    survivors = everyone if s1 is None else [i for i in everyone if s1.failures[i] is None]
+    if remaining is not None and remaining <= 0 < config.stage2.steps:
+        return stopped()
+    s2 = run_one_stage(2, mesh, models.priors, emb, survivors, init, config=config.stage2, stop_after=remaining, **common)
+    if s2.stopped:
+        return stopped()
+    finals = s2.vertices
+
+    failures = []
+    for i in everyone:
+        for n, st in ((1, s1), (2, s2)):
+            if st is not None and st.failures[i] is not None:
+                failures.append(f"{STAGE_NAMES[n]}: {st.failures[i]}; its last good mesh is in {out / slugs[i] / 'mesh.obj'}")
+    tiny = models.tiny
+    metric_rows = _metrics.compute_metrics(
+        np.asarray(mesh.vertices), list(finals), np.asarray(mesh.faces), prompts, clip=models.score_clip,
+        evaluator=None if tiny is None else tiny.evaluator, clip_views=job.score_views, evaluator_views=job.evaluator_views,
+        text_features=None if emb.clip_text is None else np.asarray(emb.clip_text),
+    )
+    metrics, prompt_docs = [], []
+    for i, (p, slug) in enumerate(zip(prompts, slugs)):
+        stage_fail = [f"{STAGE_NAMES[n]}: {st.failures[i]}" for n, st in ((1, s1), (2, s2)) if st is not None and st.failures[i]]
+        metrics.append({
+            "prompt": p, "slug": slug, **{k: v for k, v in metric_rows[i].items() if k != "prompt"},
+            "steps_run": {"stage1": None if s1 is None else s1.steps[i], "stage2": s2.steps[i]},
+            "steps_planned": {"stage1": None if config.stage1 is None else config.stage1.steps, "stage2": config.stage2.steps},
+            "wall_time_s": {"stage1": None if s1 is None else s1.wall_time, "stage2": s2.wall_time,
+                            "note": f"stage times are shared by the {len(prompts)} prompts of one vmapped run"
+                                    + ("; this invocation only (resumed)" if mode == "resume" else "")},
+            "failures": stage_fail,
+            "failed": bool(stage_fail),
+        })
+        prompt_docs.append({
+            "tool": TOOL, "prompt": p, "slug": slug, "index": i, "run_config": "../config.json",
+            "keys": {f"stage{n}": f"fold_in(fold_in(PRNGKey({config.seed}), {n}), {i})" for n in (1, 2)},
+            "settings": run_doc["settings"], "models": models.description,
+        })
+    write_outputs(out, mesh, prompts, slugs, s1, s2, finals, metrics=metrics, prompt_docs=prompt_docs,
+                  picture_size=job.picture_size, turntable_frames=job.turntable_frames)
+    status = "failed" if failures else "done"
+    run_doc.update(status=status, failures=failures, finished=_now(), wall_time_s=time.perf_counter() - t_start)
+    write_json(out / CONFIG, run_doc)
+    return JobResult(out=out, status=status, config=config, metrics=metrics, failures=failures, vertices=np.asarray(finals))
+
+
+# --- the stages --------------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class StageOutcome:
+    """One stage for every prompt of the run (prompts that did not enter it keep their input)."""
+
+    vertices: np.ndarray  # (P, V, 3) normalised-frame mesh of each prompt after the stage
+    history: list  # per prompt: (S, 3) per-step losses, or None when it did not run this stage
+    steps: list[int]  # per prompt: steps applied
+    failures: list  # per prompt: the failure message, or None
+    wall_time: float
+    stopped: bool = False
+
+
+def run_one_stage(n: int, mesh, priors, emb: PromptEmbeddings, active: list[int], init: np.ndarray, *, config, seed: int,
+                  system, out: Path, resume: bool, stop_after: int | None, checkpoint_every: int, devices,
+                  progress: bool) -> StageOutcome:
+    """Run stage ``n`` for the ``active`` prompts (one vmap), with a progress bar and checkpoints in OUT/checkpoints."""
+    from tqdm import tqdm
+
+    from ._run import stage_key
+    from ._stage import initial_state, load_state, prompt_keys, run_stage, save_state
+
+    P = emb.n_prompts
+    outcome = StageOutcome(vertices=init.copy(), history=[None] * P, steps=[0] * P, failures=[None] * P, wall_time=0.0)
+    if not active or config.steps == 0:
+        return outcome  # zero steps: every mesh is its input, exactly
+    ckpt = out / CHECKPOINTS / f"stage{n}.npz"
+    idx = np.asarray(active)
+    keys = prompt_keys(stage_key(seed, n), P)[idx]
+    bar = tqdm(total=config.steps, desc=f"{STAGE_NAMES[n]}, {len(active)} prompt(s)", unit="step", disable=not progress,
+               file=sys.stderr, dynamic_ncols=True)
+
+    def on_step(step: int, losses: np.ndarray) -> None:
+        bar.update(step - bar.n)
+        bar.set_postfix_str("loss " + " ".join(f"{x:.4g}" for x in losses))
+
+    sub = emb.take(active)
+    state = None
+    if resume and ckpt.is_file():
+        like = initial_state(mesh, sub, config=config, key=keys, init_vertices=init[idx], system=system)
+        try:
+            state = load_state(ckpt, like=like)
+        except ValueError as err:  # a corrupt (e.g. truncated) file or one of another state's layout
+            why = str(err).removeprefix(f"{ckpt}: ")
+            raise JobError(f"--resume: cannot continue from {ckpt}: {why}; use --overwrite to start again") from None
+    try:
+        result = run_stage(
+            mesh, priors, sub, config=config, key=keys, init_vertices=init[idx], system=system, state=state,
+            stop_after=stop_after, checkpoint_every=checkpoint_every, on_checkpoint=lambda s: save_state(ckpt, s),
+            on_step=on_step, devices=devices,
+        )
+    finally:
+        bar.close()
+    lines = iter(result.failures)
+    messages = {i: (next(lines) if s >= 0 else None) for i, s in zip(active, result.failed_step.tolist())}
+    for j, i in enumerate(active):
+        outcome.vertices[i] = result.vertices[j]
+        outcome.history[i] = result.history[j]
+        outcome.steps[i] = int(result.state.step[j])
+        outcome.failures[i] = messages.get(i)
+    outcome.wall_time = result.wall_time
+    failed = result.failed_step >= 0
+    outcome.stopped = stop_after is not None and stop_after < config.steps and not failed.all()
+    return outcome
+
+
+# --- outputs -----------------------------------------------------------------------------------------------------------
+
+
+def write_outputs(out: Path, mesh, prompts: Sequence[str], slugs: Sequence[str], s1: StageOutcome | None, s2: StageOutcome,
+                  finals: np.ndarray, *, metrics: list[dict[str, Any]], prompt_docs: list[dict[str, Any]], picture_size: int,
+                  turntable_frames: int) -> None:
+    """Every prompt's folder: meshes, pictures, metrics.json and config.json."""
+    from ..geometry import save_mesh
+    from ._outputs import grid_views, loss_plot, picture_radius, picture_settings, render_grid, turntable_gif
+    from ._stage import HISTORY_COLUMNS
+
+    V0, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    shown = [V0, *finals] + ([] if s1 is None else list(s1.vertices))
+    radius = picture_radius(*shown)
+    pic = dict(radius=radius, size=picture_size)
+    pic["settings"] = picture_settings(shown, F, frames=turntable_frames, **pic)
+    source_views = grid_views(V0, F, **pic)
+    for i, (prompt, slug) in enumerate(zip(prompts, slugs)):
+        folder = out / slug
+        folder.mkdir(parents=True, exist_ok=True)
+        save_mesh(folder / "mesh.obj", mesh, finals[i], overwrite=True)
+        rows = [("source", source_views)]
+        if s1 is not None:
+            save_mesh(folder / "stage1.obj", mesh, s1.vertices[i], overwrite=True)
+            rows.append(("Stage I", grid_views(s1.vertices[i], F, **pic)))
+        rows.append(("final", grid_views(finals[i], F, **pic)))
+        render_grid(rows, title=f"{prompt!r}").save(folder / "renders.png")
+        turntable_gif(folder / "turntable.gif", finals[i], F, frames=turntable_frames, **pic)
+        stages = ([] if s1 is None else [(1, s1)]) + [(2, s2)]
+        panels = [(STAGE_NAMES[n], st.history[i], None if st.failures[i] is None else f"non-finite at step {st.steps[i]}: stopped")
+                  for n, st in stages]
+        loss_plot(folder / "loss.png", panels, columns=HISTORY_COLUMNS, title=f"losses: {prompt!r}")
+        write_json(folder / "metrics.json", metrics[i])
+        write_json(folder / CONFIG, prompt_docs[i])
