@@ -28,6 +28,7 @@ def _settings(out):
     return cfg["fingerprint"], cfg["settings"], cfg["value_origin"]
 
 
+@pytest.mark.filterwarnings("ignore::posealign_jax.priors.TrialPriorsWarning")  # a random bundle is no trained one
 def test_run_job_and_the_cli_give_identical_meshes(tmp_path):
     bundle, mesh = build_bundle(tmp_path / "bundle"), write_uv_obj(tmp_path / "creature.obj")
     cli_out, lib_out = tmp_path / "cli", tmp_path / "lib"

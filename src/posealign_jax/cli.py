@@ -6,7 +6,8 @@ Public names:
 - Errors and exit codes: ``UsageError``, ``USAGE_ERROR`` (2), ``INTERRUPTED`` (130), ``Parser`` (an
   ``argparse.ArgumentParser`` whose errors raise ``UsageError``), ``run_main`` (a CLI's ``main``: one ``PROG: error:``
   line and exit status 2 for bad input, 130 after Ctrl-C).
-- Output: ``write_json``, ``jsonable`` (strict JSON, written atomically).
+- Output: ``write_json``, ``jsonable`` (strict JSON, written atomically); ``print_warnings`` (chosen warnings as
+  one ``PROG: warning:`` line).
 - Generated command lines: ``config_parser``, ``parse_config`` (one ``--field`` per dataclass field).
 """
 
