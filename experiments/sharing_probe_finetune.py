@@ -138,6 +138,8 @@ def main(argv=None) -> int:
             print(f"step {s + 1}: loss {np.mean([h[0] for h in hist[-25:]]):.4f} ({(time.perf_counter() - t0) / (s + 1):.2f} s/step)", flush=True)
     tuned = dataclasses.replace(unet, params=params)
     np.save(a.out / "history.npy", np.asarray([h[0] for h in hist]))
+    from flax import serialization
+    (a.out / "unet_params.msgpack").write_bytes(serialization.to_bytes(jax.device_get(params)))
 
     # the sharing test of sharing_sampling.py, shipped vs fine-tuned
     x_ref0 = jnp.asarray(ss.source_views("dachshund", "sitting", a.eval_n, seed=1, resolution=res))

@@ -20,11 +20,13 @@ from ._priors import Priors, PromptEmbeddings, embed_prompts, load_priors
 from ._run import RunResult, run, stage1, stage2, stage_key
 from ._stage import (
     HISTORY_COLUMNS,
+    LAPLACIAN_REFERENCE_VERTICES,
     PROMPT_AXIS,
     StageResult,
     StageState,
     initial_state,
     initialize_distributed,
+    laplacian_mass_scale,
     load_state,
     prompt_keys,
     run_stage,
@@ -34,6 +36,7 @@ from ._stage import (
 __all__ += [
     "GUIDANCES",
     "HISTORY_COLUMNS",
+    "LAPLACIAN_REFERENCE_VERTICES",
     "PRESETS",
     "PROMPT_AXIS",
     "REGULARIZERS",
@@ -50,6 +53,7 @@ __all__ += [
     "embed_prompts",
     "initial_state",
     "initialize_distributed",
+    "laplacian_mass_scale",
     "load_priors",
     "load_state",
     "preset",

@@ -3,10 +3,12 @@
 **Parameterisation.** A stage optimises a representation ``r`` — Laplacian coordinates δ (V, 3) or face
 Jacobians J (F, 3, 3) — of each prompt's mesh. Vertices are ``V = V_init + S(r − r0)`` with ``S`` the source's
 pre-factorised Poisson solve without its re-centring (:func:`~posealign_jax.geometry.solve_poisson` minus the
-component means), ``V_init`` the stage's starting mesh and ``r0`` its representation (δ0 = L V_init; J0 =
-G V_init + n nᵀ with the source's unit normals n — the normal column does not enter ``Gᵀ M J``, and J0 = I for
-the source). ``S`` is linear, so this equals solving for ``r`` directly; it returns ``V_init`` *exactly* at
-``r = r0`` (zero steps give back the input mesh) and keeps float32 round-off to the size of the change.
+component means), ``V_init`` the stage's starting mesh and ``r0`` its representation. Stage I's δ are
+mass-normalised, ``δ = (m̄/m) ⊙ L V`` (:func:`laplacian_mass_scale`), so that a step moves vertices by the same
+amount at any resolution, and ``S(d) = L⁺((m/m̄) ⊙ d)``; Stage II's J0 = G V_init + n nᵀ with the source's unit
+normals n (the normal column does not enter ``Gᵀ M J``, and J0 = I for the source) and ``S(d) = L⁺ Gᵀ M d``.
+``S`` is linear, so this equals solving for ``r`` directly; it returns ``V_init`` *exactly* at ``r = r0`` (zero
+steps give back the input mesh) and keeps float32 round-off to the size of the change.
 
 **Objective** per prompt and step (``StageConfig``): ``guidance_weight · G + R`` with G the CLIP loss over
 ``views`` random cameras (random backgrounds), or the mean over views of the (pose-aligned) SDS loss (white
@@ -58,6 +60,9 @@ from ._priors import Priors, PromptEmbeddings
 PROMPT_AXIS = "prompts"
 #: Columns of ``StageState.history``.
 HISTORY_COLUMNS = ("total", "guidance", "regularizer")
+#: Stage I's Laplacian coordinates are mass-normalised to a mesh of this many vertices (``laplacian_mass_scale``):
+#: the size of a typical mesh of the paper's, so that its learning rate keeps its meaning.
+LAPLACIAN_REFERENCE_VERTICES = 5000
 #: How often one step may be retried with larger renderer buffers.
 MAX_OVERFLOW_RETRIES = 4
 #: Cameras drawn (from a fixed key) to plan the renderer's buffers before the loop, and their headroom.
@@ -155,9 +160,24 @@ class StageResult:
 # --- the objective ---------------------------------------------------------------------------------------------------
 
 
+def laplacian_mass_scale(system: PoissonSystem) -> Float[Array, "V"]:
+    """(V,) ``m_i / m̄``: each vertex's lumped mass (a third of its faces' areas) over the mean vertex mass of a
+    mesh of the same area with ``LAPLACIAN_REFERENCE_VERTICES`` vertices.
+
+    Stage I optimises ``δ̃ = (m̄ / m) ⊙ L V`` rather than ``δ = L V``. ``L`` (the cotangent stiffness matrix) is
+    about ``M Δ``, so ``δ`` shrinks with the vertex area while ``L⁻¹`` grows with the vertex count: a fixed Adam
+    step on δ moved vertices in proportion to the resolution. ``M⁻¹ L V`` is the discrete mean-curvature normal,
+    independent of the resolution; the constant ``m̄`` keeps the paper's learning rate meaning what it means on a
+    mesh of the reference size (there ``δ̃ ≈ δ``).
+    """
+    areas = system.areas
+    mass = jnp.zeros((system.n_vertices,), areas.dtype).at[system.faces.reshape(-1)].add(jnp.repeat(areas / 3.0, 3))
+    return mass * (LAPLACIAN_REFERENCE_VERTICES / jnp.sum(areas))
+
+
 def _delta_vertices(system: PoissonSystem, kind: str, d: Array) -> Float[Array, "V 3"]:
     """``S(d)``: the vertex change of a representation change d (the Poisson solve without re-centring)."""
-    b = d if kind == "laplacian" else jacobian_rhs(system, d)
+    b = laplacian_mass_scale(system).astype(d.dtype)[:, None] * d if kind == "laplacian" else jacobian_rhs(system, d)
     return solve_poisson(system, b) - system.component_means.astype(b.dtype)[system.components]
 
 
@@ -306,7 +326,7 @@ def _check_embeddings(config: StageConfig, emb: PromptEmbeddings) -> None:
 
 def _initial_representation(system: PoissonSystem, kind: str, V: Array, normals: Array) -> Array:
     if kind == "laplacian":
-        return laplacian_coordinates(system, V)
+        return laplacian_coordinates(system, V) / laplacian_mass_scale(system).astype(V.dtype)[:, None]
     return face_jacobians(system, V) + normals[:, :, None] * normals[:, None, :]
 
 
