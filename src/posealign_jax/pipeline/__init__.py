@@ -14,7 +14,8 @@ Public names, grouped:
   ``embed_prompts``.
 - Stages in memory (``_run.py``, ``_stage.py``): ``run``, ``RunResult``, ``stage1``, ``stage2``, ``stage_key``,
   ``run_stage``, ``StageResult``, ``StageState``, ``initial_state``, ``load_state``, ``save_state``, ``prompt_keys``,
-  ``delta_vertices``, ``HISTORY_COLUMNS``, ``PROMPT_AXIS``, ``initialize_distributed``; one jitted step as the loop
+  ``delta_vertices``, ``laplacian_mass_scale``, ``LAPLACIAN_REFERENCE_VERTICES``, ``HISTORY_COLUMNS``, ``PROMPT_AXIS``,
+  ``initialize_distributed``; one jitted step as the loop
   runs it (benchmarks time it): ``setup_stage``, ``plan_stage_raster``, ``StageShared``, ``stage_step``.
 - Pictures of a run (``_outputs.py``): ``grid_views``, ``loss_plot``, ``picture_radius``, ``picture_settings``,
   ``render_grid``, ``turntable_gif``.
@@ -43,12 +44,14 @@ from ._priors import Priors, PromptEmbeddings, embed_prompts, load_priors
 from ._run import RunResult, run, stage1, stage2, stage_key
 from ._stage import (
     HISTORY_COLUMNS,
+    LAPLACIAN_REFERENCE_VERTICES,
     PROMPT_AXIS,
     StageResult,
     StageState,
     delta_vertices,
     initial_state,
     initialize_distributed,
+    laplacian_mass_scale,
     load_state,
     prompt_keys,
     run_stage,
@@ -69,8 +72,9 @@ __all__ = [
     # models and prompts
     "Priors", "PromptEmbeddings", "embed_prompts", "load_priors",
     # stages in memory
-    "HISTORY_COLUMNS", "PROMPT_AXIS", "RunResult", "StageResult", "StageState", "delta_vertices", "initial_state",
-    "initialize_distributed", "load_state", "prompt_keys", "run", "run_stage", "save_state", "stage1", "stage2",
+    "HISTORY_COLUMNS", "LAPLACIAN_REFERENCE_VERTICES", "PROMPT_AXIS", "RunResult", "StageResult", "StageState",
+    "delta_vertices", "initial_state", "initialize_distributed", "laplacian_mass_scale", "load_state", "prompt_keys",
+    "run", "run_stage", "save_state", "stage1", "stage2",
     "stage_key", "StageShared", "plan_stage_raster", "setup_stage", "stage_step",
     # pictures
     "grid_views", "loss_plot", "picture_radius", "picture_settings", "render_grid", "turntable_gif",
