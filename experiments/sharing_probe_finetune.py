@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import time
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -115,12 +116,12 @@ def main(argv=None) -> int:
         a_r = abar[t_ref][:, None, None, None]
         xr_t = jnp.sqrt(a_r) * xr + jnp.sqrt(1 - a_r) * eps
         net = dataclasses.replace(unet, params=params)
-        out = jax.lax.cond(use_ref,
-                           lambda: net(x_t, t.astype(jnp.float32), txt, reference=Reference(x=xr_t, t=t_ref.astype(jnp.float32), text_states=txt)),
-                           lambda: net(x_t, t.astype(jnp.float32), txt))
+        # use_ref is static: a lax.cond between the two branches made the step 15-30x slower on XLA:CPU
+        ref = Reference(x=xr_t, t=t_ref.astype(jnp.float32), text_states=txt) if use_ref else None
+        out = net(x_t, t.astype(jnp.float32), txt, reference=ref)
         return jnp.mean((out[..., :3] - eps) ** 2)
 
-    @jax.jit
+    @partial(jax.jit, static_argnames=("use_ref",))
     def step_fn(params, opt_state, x, xr, txt, key, use_ref):
         loss, g = jax.value_and_grad(loss_fn)(params, x, xr, txt, key, use_ref)
         upd, opt_state = opt.update(g, opt_state, params)

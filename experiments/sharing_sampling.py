@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import time
+from functools import partial
 from pathlib import Path
 
 import jax
@@ -49,7 +50,7 @@ def make_sampler(unet, schedule, *, steps: int, ratio: float):
     stride = T // steps
     ts = jnp.arange(steps - 1, -1, -1) * stride
 
-    @jax.jit
+    @partial(jax.jit, static_argnames=("use_ref",))
     def sample(noise, x_ref0, cond, uncond, cfg, log_bias, use_ref, key):
         n = noise.shape[0]
         texts = jnp.concatenate([jnp.broadcast_to(cond, (n, *cond.shape)), jnp.broadcast_to(uncond, (n, *cond.shape))])
@@ -64,9 +65,8 @@ def make_sampler(unet, schedule, *, steps: int, ratio: float):
             ref_x = jnp.sqrt(ar) * x_ref0 + jnp.sqrt(1.0 - ar) * noise
             ref = Reference(x=jnp.concatenate([ref_x, ref_x]), t=jnp.full((2 * n,), t_ref, jnp.float32), text_states=texts)
             xx = jnp.concatenate([x, x])
-            out = jax.lax.cond(use_ref,
-                               lambda: unet(xx, t2, texts, reference=ref, sharing=Sharing(log_bias=log_bias)),
-                               lambda: unet(xx, t2, texts))
+            # use_ref is static: a lax.cond between the branches is many times slower on XLA:CPU
+            out = unet(xx, t2, texts, reference=ref, sharing=Sharing(log_bias=log_bias)) if use_ref else unet(xx, t2, texts)
             e = out[..., :3]
             e = e[n:] + cfg * (e[:n] - e[n:])
             return ddpm_step(schedule, x, e, a, a_prev, jax.random.normal(k, x.shape)), None

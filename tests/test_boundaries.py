@@ -79,6 +79,8 @@ def test_the_check_sees_every_form_of_a_private_import(tmp_path):
 def test_no_import_of_another_packages_private_module(folder):
     bad = []
     for path in sorted((ROOT / folder).rglob("*.py")):
+        if any(part.startswith(("_work", ".")) for part in path.relative_to(ROOT).parts):
+            continue  # experiments/_work: git-ignored scratch (old checkouts, run folders), not the project's code
         for line, parts in imported_names(path):
             why = private_violation(path, parts)
             if why:

@@ -1,0 +1,197 @@
+"""Fine-tune the tiny IF to use its reference branch: the recipe of ``sharing_probe_finetune.py``, checkpointed.
+
+Each step draws a batch of renders of PRIOR_TRAIN creatures (species A, one of A's training poses) with A's
+caption (10 % empty). With probability ``--reference-fraction`` the step also runs the reference branch the way
+pose-aligned SDS does: a render of a creature of *another* species B in the same pose, from the same camera, noised
+with the target's noise to ``⌊ratio · t⌋`` and run with A's text states; the other steps are the plain ε-MSE, so
+that the prior stays a text-to-image model. The world's pose bias is kept (giraffes and horses only standing, as
+targets and as references), so "a sitting giraffe" is never seen: what the prior can learn is to take the layout
+from the reference and the species from the text, which is what PoseAlign asks of a large prior.
+
+The renders are made once (``OUT/data.npz``); the state (parameters, Adam, an EMA of the parameters, the step) is
+written to ``OUT/checkpoint.msgpack`` every ``--checkpoint-every`` steps and at the end, and ``--resume`` continues
+from it. At the end the EMA weights are written as a bundle folder (``OUT/bundle``: the base bundle with this
+U-Net) and, unless ``--eval-n 0``, the sharing-while-sampling rows of ``sharing_sampling.py`` are written to
+``OUT/sharing.json``.
+
+    taskset -c 1 .venv/bin/python experiments/train_sharing.py --steps 1000 --out experiments/_work/share1
+    taskset -c 1 .venv/bin/python experiments/train_sharing.py --steps 2000 --out experiments/_work/share1 --resume
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import serialization
+
+from posealign_jax import priors as ppriors
+from posealign_jax.models import Reference
+
+import probe_bundle  # noqa: E402  (this folder)
+import sharing_probe_finetune as probe  # noqa: E402
+import sharing_sampling as ss  # noqa: E402
+from posealign_jax.priors import world
+
+
+def _save(path: Path, tree) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(serialization.to_bytes(jax.device_get(tree)))
+    os.replace(tmp, path)
+
+
+def _data(a, res):
+    path = a.out / "data.npz"
+    if path.exists():
+        z = np.load(path)
+        return {tuple(k.split("|")): z[k] for k in z.files}
+    t0 = time.perf_counter()
+    data = probe.render_set(a.seeds, a.views, res, jax.random.PRNGKey(a.data_seed))
+    np.savez(path, **{f"{sp}|{pose}": v for (sp, pose), v in data.items()})
+    print(f"rendered {sum(v.shape[0] * v.shape[1] for v in data.values())} images in {time.perf_counter() - t0:.0f} s", flush=True)
+    return data
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--steps", type=int, default=1000, help="total steps (a resumed run continues to this count)")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--ema", type=float, default=0.99, help="EMA decay of the weights (the bundle gets the EMA)")
+    p.add_argument("--seeds", type=int, default=6, help="PRIOR_TRAIN individuals per species and pose")
+    p.add_argument("--views", type=int, default=8)
+    p.add_argument("--data-seed", type=int, default=123)
+    p.add_argument("--reference-fraction", type=float, default=0.5)
+    p.add_argument("--ratio", type=float, default=0.5, help="the reference is noised to floor(ratio * t)")
+    p.add_argument("--checkpoint-every", type=int, default=50)
+    p.add_argument("--eval-n", type=int, default=16)
+    p.add_argument("--resume", action="store_true")
+    p.add_argument("--out", type=Path, required=True)
+    a = p.parse_args(argv)
+    if a.out.exists() and not a.resume:
+        p.error(f"{a.out} exists (pass --resume to continue it)")
+    a.out.mkdir(parents=True, exist_ok=True)
+    tiny = ppriors.load("tiny")
+    unet, schedule, t5, evaluator = tiny.unet, tiny.schedule, tiny.text_encoder, tiny.evaluator
+    res = int(evaluator.config.resolution)
+    data = _data(a, res)
+    caps = {sp: list(world.captions_for(sp)) for sp in world.SPECIES}
+    ids, mask = t5.tokenize([c for sp in world.SPECIES for c in caps[sp]] + [""])
+    states = np.asarray(t5.encode(ids, mask))
+    ncap, empty = len(caps[world.SPECIES[0]]), states[-1]
+    by_pose = {pose: [sp for sp in world.SPECIES if (sp, pose) in data] for pose in world.POSES}
+    targets = sorted(data)
+    abar = jnp.asarray(schedule.alphas_cumprod, jnp.float32)
+    T = int(schedule.num_train_timesteps)
+    n_seeds = next(iter(data.values())).shape[0]
+
+    def batch(step):
+        r = np.random.default_rng([a.data_seed, step])
+        x, xr, txt = [], [], []
+        for _ in range(a.batch):
+            sp, pose = targets[r.integers(len(targets))]
+            others = [s for s in by_pose[pose] if s != sp]
+            ref_sp = others[r.integers(len(others))]
+            i, j, k = r.integers(n_seeds), r.integers(a.views), r.integers(n_seeds)
+            x.append(data[(sp, pose)][i, j])
+            xr.append(data[(ref_sp, pose)][k, j])
+            txt.append(states[world.SPECIES.index(sp) * ncap + r.integers(ncap)] if r.random() > 0.1 else empty)
+        return jnp.asarray(np.stack(x)), jnp.asarray(np.stack(xr)), jnp.asarray(np.stack(txt)), bool(r.random() < a.reference_fraction)
+
+    opt = optax.adam(a.lr)
+    state = {"params": unet.params, "opt": opt.init(unet.params), "ema": unet.params, "step": 0}
+    ckpt = a.out / "checkpoint.msgpack"
+    if a.resume and ckpt.exists():
+        state = serialization.from_bytes(state, ckpt.read_bytes())
+        print(f"resumed at step {int(state['step'])}", flush=True)
+    hist_path = a.out / "history.json"
+    hist = json.loads(hist_path.read_text()) if a.resume and hist_path.exists() else []
+
+    def loss_fn(params, x, xr, txt, key, use_ref):
+        k1, k2 = jax.random.split(key)
+        B = x.shape[0]
+        t = jax.random.randint(k1, (B,), 0, T)
+        eps = jax.random.normal(k2, x.shape)
+        a_t = abar[t][:, None, None, None]
+        x_t = jnp.sqrt(a_t) * x + jnp.sqrt(1 - a_t) * eps
+        t_ref = jnp.floor(a.ratio * t.astype(jnp.float32)).astype(jnp.int32)
+        a_r = abar[t_ref][:, None, None, None]
+        xr_t = jnp.sqrt(a_r) * xr + jnp.sqrt(1 - a_r) * eps
+        net = dataclasses.replace(unet, params=params)
+        # use_ref is static: a lax.cond between the two branches made the step 15-30x slower on XLA:CPU
+        ref = Reference(x=xr_t, t=t_ref.astype(jnp.float32), text_states=txt) if use_ref else None
+        out = net(x_t, t.astype(jnp.float32), txt, reference=ref)
+        return jnp.mean((out[..., :3] - eps) ** 2)
+
+    @partial(jax.jit, static_argnames=("use_ref",))
+    def step_fn(st, x, xr, txt, key, use_ref):
+        loss, g = jax.value_and_grad(loss_fn)(st["params"], x, xr, txt, key, use_ref)
+        upd, opt_state = opt.update(g, st["opt"], st["params"])
+        params = optax.apply_updates(st["params"], upd)
+        ema = jax.tree_util.tree_map(lambda e, q: a.ema * e + (1 - a.ema) * q, st["ema"], params)
+        return {"params": params, "opt": opt_state, "ema": ema, "step": st["step"] + 1}, loss
+
+    t0, start = time.perf_counter(), int(state["step"])
+    while int(state["step"]) < a.steps:
+        s = int(state["step"])
+        x, xr, txt, use_ref = batch(s)
+        state, loss = step_fn(state, x, xr, txt, jax.random.PRNGKey(s), use_ref)
+        hist.append([s, float(loss), use_ref])
+        done = int(state["step"])
+        if done % 25 == 0:
+            rec = hist[-25:]
+            print(f"step {done}: loss {np.mean([h[1] for h in rec]):.4f} ({(time.perf_counter() - t0) / (done - start):.2f} s/step)", flush=True)
+        if done % a.checkpoint_every == 0 or done == a.steps:
+            _save(ckpt, state)
+            hist_path.write_text(json.dumps(hist))
+    _save(a.out / "ema_params.msgpack", state["ema"])
+    bundle = a.out / "bundle"
+    if bundle.exists():
+        import shutil
+
+        shutil.rmtree(bundle)
+    probe_bundle.main(["--params", str(a.out / "ema_params.msgpack"), "--out", str(bundle),
+                       "--note", f"train_sharing.py {' '.join(argv or [])} (EMA {a.ema}), step {int(state['step'])}"])
+    if a.eval_n:
+        tuned = dataclasses.replace(unet, params=state["ema"])
+        rows = ss_rows(tuned, schedule, t5, evaluator, res, a.eval_n)
+        (a.out / "sharing.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(a).items()}, "rows": rows}, indent=1))
+    return 0
+
+
+def ss_rows(net, schedule, t5, evaluator, res, n, species=("pig", "horse", "giraffe"), biases=("none", "0", "2")):
+    """The sharing-while-sampling rows (sitting dachshund reference, DDPM 100 steps, CFG 7.5)."""
+    from posealign_jax.priors import classify, prompt_for
+
+    x_ref0 = jnp.asarray(ss.source_views("dachshund", "sitting", n, seed=1, resolution=res))
+    noise = jax.random.normal(jax.random.PRNGKey(0), x_ref0.shape)
+    ids, mask = t5.tokenize([prompt_for(s) for s in species] + [""])
+    st = jnp.asarray(t5.encode(ids, mask))
+    sample = ss.make_sampler(net, schedule, steps=100, ratio=0.5)
+    pose_i = evaluator.config.poses.index("sitting")
+    rows = []
+    for si, sp in enumerate(species):
+        for b in biases:
+            use = b != "none"
+            xs = sample(noise, x_ref0, st[si], st[-1], jnp.float32(7.5), jnp.float32(float(b) if use else 0.0), use, jax.random.PRNGKey(7))
+            ls, lp = classify(evaluator, (np.asarray(xs) + 1) / 2)
+            row = {"species": sp, "sharing_bias": b,
+                   "species_accuracy": float(np.mean(ls.argmax(-1) == evaluator.config.species.index(sp))),
+                   "pose_is_source": float(np.mean(lp.argmax(-1) == pose_i)),
+                   "poses": {q: float(np.mean(lp.argmax(-1) == j)) for j, q in enumerate(evaluator.config.poses)}}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
