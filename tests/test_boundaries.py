@@ -104,3 +104,16 @@ def test_every_package_init_has_a_docstring_listing_its_public_names():
         missing = [n for n in names if f"``{n}``" not in doc]
         assert not missing, f"{init}: docstring does not list {missing}"
         assert not any(isinstance(n, ast.FunctionDef) and n.name == "__getattr__" for n in tree.body), f"{init}: lazy __getattr__"
+
+
+def test_code_comments_and_the_readme_cite_results_not_sessions():
+    """Measurements are cited by their RESULTS section, never by which session took them (issue 29)."""
+    import re
+
+    word = re.compile(r"\bsessions?\b", re.IGNORECASE)
+    allowed = re.compile(r"test session", re.IGNORECASE)  # pytest's own term
+    files = sorted((SRC / "posealign_jax").rglob("*.py")) + [ROOT / "README.md"]
+    bad = [f"{p.relative_to(ROOT)}:{i}" for p in files for i, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1)
+           if word.search(allowed.sub("", line))]
+    assert not bad, "\n".join(bad)
+    assert sum(1 for _ in (ROOT / "README.md").open(encoding="utf-8")) <= 250

@@ -1,6 +1,6 @@
 """2-D convolution of the U-Net: ``nn.Conv``'s parameters and results, with a Winograd path for wide 3×3 layers on CPU.
 
-XLA:CPU's direct 3×3 convolution ran at ~80 GFLOP/s on the AVX2 cores of earlier sessions' machines; torch's oneDNN was about as fast,
+XLA:CPU's direct 3×3 convolution ran at ~80 GFLOP/s on AVX2 cores (benchmarks/RESULTS.md); torch's oneDNN was about as fast,
 and at IF-XL-like widths convolutions are 80 % of a U-Net forward. Winograd's F(2×2, 3×3) algorithm computes each
 2×2 output tile from a 4×4 input tile with 16 products instead of 36 — as 16 independent matrix products
 ``(tiles × C) @ (C × O)`` on transformed tiles and weights — so it does 2.25× fewer multiplications. It pays on CPU
@@ -35,8 +35,8 @@ __all__ = ["WINOGRAD_COLLECTION", "Conv2d", "conv2d", "prepares_winograd", "wino
 _G = np.array([[1.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0.0, 0.0, 1.0]], np.float32)
 _GG = np.kron(_G, _G)  # (16, 9): U[4a + b] = Σ_kl G[a, k] G[b, l] g[3k + l]
 
-# Where Winograd pays on XLA:CPU (tuned on one core of the eleventh session's machine: benchmarks/RESULTS.md, "3×3
-# convolutions"; the bands below were re-tuned on an AVX-512 machine): both channel
+# Where Winograd pays on XLA:CPU (tuned on one core: benchmarks/RESULTS.md, "3×3 convolutions"; the bands below
+# were re-tuned on an AVX-512 machine): both channel
 # counts at least _MIN_CHANNELS and at least _MIN_TILES 2×2 output tiles in the batch — or only _MIN_TILES_WIDE for
 # layers with at least _WIDE channels each and at most _SMALL_WEIGHTS weights per tap (IF-XL-like 16² layers; with
 # more weights their transform, 16·C·O floats written per call, costs more than the products save). Narrower layers

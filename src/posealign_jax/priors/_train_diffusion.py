@@ -75,7 +75,7 @@ class DiffusionTrainConfig:
         the average and ``snapshot_raw/`` the last step's parameters. 0 (the default): no average, ``snapshot/``
         holds the last step's parameters. Diffusion models are usually sampled from such an average (DDPM,
         IF); the tiny IF's held-out samples swung by up to 0.5 per prompt between checkpoints 250 steps apart
-        (experiments/RESULTS.md, seventh session), which an average over ~1/(1 − d) steps damps.
+        (experiments/RESULTS.md, "a high-noise loss weighting"), which an average over ~1/(1 − d) steps damps.
     """
 
     data: str = "experiments/_work/data/prior_white"
@@ -157,7 +157,7 @@ def scheduler_config(config: DiffusionTrainConfig) -> dict[str, Any]:
         "clip_sample_range": 1.0,
         # x₀ clipped at ±1, not IF stage I's dynamic thresholding (thresholding, 0.95, 1.5): on the tiny IF (32
         # held-out samples per prompt, DDPM 100, CFG 7.5) thresholding lowered the species mean on both weights
-        # tried (0.85 → 0.81 and 0.85 → 0.80; experiments/RESULTS.md, sixth session)
+        # tried (0.85 → 0.81 and 0.85 → 0.80; experiments/RESULTS.md, "IF's dynamic thresholding")
         "thresholding": False,
         "dynamic_thresholding_ratio": 0.995,
         "sample_max_value": 1.0,
