@@ -84,6 +84,8 @@ def _parser() -> argparse.ArgumentParser:
     add("--sharing-bias", type=float, default=None, metavar="B",
         help="pose-aligned SDS: added to the target's attention scores on the reference's keys; > 0 weights the "
         f"reference (the source's pose) more (default: {_PAPER} 0)")
+    add("--stage1-lr", type=float, default=None, metavar="LR",
+        help=f"Stage I's Adam learning rate (default: {_PAPER} the paper's 2e-5)")
     add("--stage2-lr", type=float, default=None, metavar="LR",
         help=f"Stage II's Adam learning rate (default: {_PAPER} the paper's 2.5e-3)")
     add("--regularizer-weight", type=float, default=None, metavar="W",
@@ -112,8 +114,8 @@ def _parser() -> argparse.ArgumentParser:
 
 #: flags that are Job fields of the same name (the rest: prompts' default, --out, --resume/--overwrite, --quiet).
 JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "resolution",
-             "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "stage2_lr", "regularizer_weight",
-             "rotation_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
+             "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "stage1_lr", "stage2_lr",
+             "regularizer_weight", "rotation_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
              "evaluator_views")
 
 

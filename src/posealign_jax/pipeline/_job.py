@@ -72,7 +72,8 @@ class Job:
       stage1_steps, stage2_steps: Adam steps. views: cameras per step (both stages). resolution: render size.
       guidance_scale, t_range, reference_ratio, sharing_bias: the SDS stages' CFG scale, timestep fractions
         (lo, hi), reference noise ratio and log-bias on the reference's keys.
-      stage2_lr, regularizer_weight, rotation_weight: Stage II's learning rate and regulariser weights.
+      stage1_lr: Stage I's learning rate. stage2_lr, regularizer_weight, rotation_weight: Stage II's learning
+        rate and regulariser weights.
       devices: shard the prompts over this many devices, or ``"all"``; None = one device.
       checkpoint_every: write OUT/checkpoints every N steps (and at each stage's end).
       picture_size, turntable_frames: pixels per view of renders.png/turntable.gif, and the GIF's frames.
@@ -94,6 +95,7 @@ class Job:
     t_range: tuple[float, float] | None = None
     reference_ratio: float | None = None
     sharing_bias: float | None = None
+    stage1_lr: float | None = None
     stage2_lr: float | None = None
     regularizer_weight: float | None = None
     rotation_weight: float | None = None
@@ -144,6 +146,7 @@ RECOMMENDED_SETTINGS = (
     ("t_range", "t_range", (1, 2), "t_range", "diffusion"),
     ("reference_ratio", "reference_ratio", (1, 2), "reference_ratio", "diffusion"),
     ("sharing_bias", "sharing_log_bias", (1, 2), "sharing.log_bias", "diffusion"),
+    ("stage1_lr", "stage1_learning_rate", (1,), "learning_rate", "always"),
     ("stage2_lr", "stage2_learning_rate", (2,), "learning_rate", "always"),
     ("regularizer_weight", "regularizer_weight", (2,), "regularizer_weight", "regularizer"),
     ("rotation_weight", "rotation_weight", (2,), "rotation_weight", "jacobian"),
@@ -238,6 +241,7 @@ def check_job(job: Job) -> None:
         raise JobError("--picture-size must be at least 16 and --turntable-frames at least 1")
     positive, non_negative = (lambda x: x > 0), (lambda x: x >= 0)
     checks = (("guidance_scale", "--guidance-scale", positive, "a positive number"),
+              ("stage1_lr", "--stage1-lr", positive, "a positive number"),
               ("stage2_lr", "--stage2-lr", positive, "a positive number"),
               ("regularizer_weight", "--regularizer-weight", non_negative, "a non-negative number"),
               ("rotation_weight", "--rotation-weight", non_negative, "a non-negative number"),
