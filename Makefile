@@ -7,11 +7,19 @@ STAMP  := $(VENV)/.installed-stamp
 
 .PHONY: test test-slow bench demo clean-venv
 
+# Two set-ups: `make demo` installs the package and what the job needs (`pip install -e .`); `make test` adds the
+# test extra (pytest, hypothesis, and torch/diffusers/transformers for the parity tests) on top.
 # lpips (the reference for tests/test_lpips.py) is installed without its dependencies: it requires torchvision,
 # whose PyPI wheel does not load against the CPU torch build the test extra pins; the test supplies the trunks.
-$(STAMP): pyproject.toml Makefile
+RUN_STAMP := $(VENV)/.installed-run-stamp
+
+$(RUN_STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e .
+	touch $(RUN_STAMP)
+
+$(STAMP): $(RUN_STAMP)
 	$(PY) -m pip install -q -e '.[test]'
 	$(PY) -m pip install -q --no-deps 'lpips==0.1.4'
 	touch $(STAMP)
@@ -26,13 +34,13 @@ test: $(STAMP)
 
 # The embedded default job (a sitting teddy bear -> "a giraffe", "a horse", "a pig" with the tiny priors) into
 # runs/demo; --overwrite replaces only a folder this tool wrote, so a second `make demo` starts afresh.
-demo: $(STAMP)
+demo: $(RUN_STAMP)
 	$(PY) -m posealign_jax.run --out runs/demo --overwrite
 
 test-slow: $(STAMP)
 	$(PY) -m pytest -q -m slow -n $(TEST_WORKERS) --dist loadfile
 
-bench: $(STAMP)
+bench: $(RUN_STAMP)
 	$(PY) benchmarks/bench_poisson.py
 
 clean-venv:
