@@ -337,6 +337,26 @@ def test_an_out_that_cannot_be_created_is_refused_before_any_model_loads(files, 
     assert plain.read_text() == "mine" and sorted(p.name for p in tmp_path.iterdir()) == ["plain.txt"]
 
 
+def test_a_step_that_cannot_fit_the_memory_is_refused_before_any_compile_or_write(files, tmp_path, capsys, monkeypatch):
+    """--resolution 4096 once ran minutes and died with RESOURCE_EXHAUSTED; now a lower bound refuses it at once."""
+    from posealign_jax.pipeline import _memory
+
+    monkeypatch.setattr(_memory, "available_memory", lambda: 4 * 2**30)
+    out = tmp_path / "huge"
+    assert main(args_for(files["bundle"], files["mesh"], out, "--resolution", "4096")) == 2
+    line = one_error_line(capsys.readouterr().err)
+    assert "needs at least" in line and "GiB" in line and "4.0 GiB available" in line and "--resolution" in line, line
+    assert not out.exists()  # nothing written
+    # the estimate is a lower bound: the renderer's default pair capacity, and XLA's analysis of the model's forward
+    from posealign_jax import pipeline as pl
+
+    bundle = pl.Priors.from_tiny(priors.load(files["bundle"]))
+    st = pl.Stage2Config(views=2)
+    e = _memory.stage_memory(st, bundle, stage=2, n_faces=100, n_prompts=3, resolution=32)
+    assert e.model_bytes == 0 and e.render_bytes == 2 * 3 * 2 * (12 * 100 + 4 * 32 * 32) * _memory.RENDER_BYTES_PER_PAIR
+    assert _memory.check_memory([e], e.total) is None and "Stage 2" in _memory.check_memory([e], e.total - 1)
+
+
 def test_a_corrupt_checkpoint_is_refused_on_resume(stage1_run, files, capsys):
     out = files["root"] / "corrupt_checkpoint"
     shutil.copytree(stage1_run, out)

@@ -369,6 +369,24 @@ def _clear(out: Path) -> None:
             item.unlink()
 
 
+def _check_memory(config: RunConfig, priors, emb: PromptEmbeddings, n_faces: int, n_prompts: int, devices) -> None:
+    """JobError when a stage's step cannot fit the memory (``_memory.py``: lower bounds, before any compile)."""
+    from ._memory import available_memory, check_memory, stage_memory
+    from ._stage import _resolution as stage_resolution
+
+    import jax
+
+    n_devices = jax.device_count() if devices == "all" else (devices or 1)
+    per_device = -(-n_prompts // n_devices)
+    text_shape = None if emb.cond is None else tuple(emb.cond.shape[1:])
+    estimates = [stage_memory(st, priors, stage=i, n_faces=n_faces, n_prompts=per_device,
+                              resolution=stage_resolution(st, priors), text_shape=text_shape)
+                 for i, st in ((1, config.stage1), (2, config.stage2)) if st is not None and st.steps > 0]
+    message = check_memory(estimates, available_memory())
+    if message:
+        raise JobError(message)
+
+
 def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bool, log, command, systems, stop_after,
              t_start: float, written: dict[str, Any]) -> JobResult:
     """The job in a claimed OUT; ``written["run_doc"]`` is set once OUT/config.json says "running"."""
@@ -396,6 +414,7 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
         emb = embed_prompts(models.priors, prompts, config=config)
     except ValueError as err:
         raise JobError(str(err)) from None
+    _check_memory(config, models.priors, emb, mesh.n_faces, len(prompts), devices)
     slugs = prompt_slugs(prompts)
     settings_doc = {
         "format": FORMAT,
