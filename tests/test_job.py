@@ -1,6 +1,6 @@
 """``pipeline.run_job`` and ``python -m posealign_jax.run`` run the same job: the same settings (the tiny bundle's
 recommendations applied in both), the same folder, identical meshes — for a random-weights bundle's 2 + 2 steps, and
-(slow) for the embedded default job at 2 + 2 steps with the shipped tiny priors."""
+for the embedded default job at 2 + 2 steps with the shipped tiny priors (the issue's acceptance; ~1 min)."""
 
 from __future__ import annotations
 
@@ -62,7 +62,6 @@ def test_bad_input_to_run_job_is_a_job_error_and_touches_nothing(tmp_path):
 
 
 @pytest.mark.skipif(not (priors.bundle_root("tiny") / priors.MANIFEST).is_file(), reason="the tiny priors are not shipped")
-@pytest.mark.slow
 def test_the_default_job_at_2_plus_2_steps_is_the_same_from_the_library_and_the_cli(tmp_path):
     options = dict(picture_size=32, turntable_frames=2, score_views=0, evaluator_views=0)
     flags = ["--stage1-steps", "2", "--stage2-steps", "2", "--picture-size", "32", "--turntable-frames", "2",
