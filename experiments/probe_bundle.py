@@ -1,12 +1,12 @@
 """Write a trial bundle folder: the shipped tiny bundle with its U-Net's weights replaced by a probe's fine-tuned ones.
 
-``experiments/sharing_probe_finetune.py`` saves ``unet_params.msgpack``; this copies the shipped bundle (or
+``experiments/train_sharing.py`` saves ``ema_params.msgpack``; this copies the shipped bundle (or
 ``--base``) to ``--out``, writes the fine-tuned U-Net in the diffusers layout and re-hashes the MANIFEST's files, so
 that ``python -m posealign_jax.run --model OUT`` runs the pipeline with it (every other model unchanged). Optional
 ``--recommended KEY=VALUE`` entries override the MANIFEST's recommended settings (JSON values).
 
-    .venv/bin/python experiments/probe_bundle.py --params experiments/_work/probe2/unet_params.msgpack \\
-        --out experiments/_work/probe2/bundle --recommended stage2_steps=300
+    .venv/bin/python experiments/probe_bundle.py --params experiments/_work/share1/ema_params.msgpack \\
+        --out experiments/_work/share1/bundle2 --recommended stage2_steps=300
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def sha256(path: Path) -> str:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--params", type=Path, required=True, help="unet_params.msgpack of a probe run")
+    p.add_argument("--params", type=Path, required=True, help="U-Net parameters (flax msgpack) of a train_sharing.py run")
     p.add_argument("--out", type=Path, required=True, help="new bundle folder (must not exist)")
     p.add_argument("--base", default=str(SHIPPED_TINY), help="bundle to copy (default: the shipped tiny bundle)")
     p.add_argument("--note", default="", help="a note added to the MANIFEST")

@@ -1,4 +1,4 @@
-"""Fine-tune the tiny IF to use its reference branch: the recipe of ``sharing_probe_finetune.py``, checkpointed.
+"""Fine-tune the tiny IF to use its reference branch (the sharing probe, checkpointed and resumable).
 
 Each step draws a batch of renders of PRIOR_TRAIN creatures (species A, one of A's training poses) with A's
 caption (10 % empty). With probability ``--reference-fraction`` the step also runs the reference branch the way
@@ -35,12 +35,30 @@ import optax
 from flax import serialization
 
 from posealign_jax import priors as ppriors
+from posealign_jax import render
 from posealign_jax.models import Reference
 
 import probe_bundle  # noqa: E402  (this folder)
-import sharing_probe_finetune as probe  # noqa: E402
 import sharing_sampling as ss  # noqa: E402
 from posealign_jax.priors import world
+
+
+def render_set(seeds: int, views: int, res: int, key):
+    """{(species, pose): (seeds, views, r, r, 3)} renders in [-1, 1] of PRIOR_TRAIN individuals in their training
+    poses; view j of seed i uses the same camera for every species (so that pairs share cameras)."""
+    out = {}
+    cams_of = [render.sample_cameras(jax.random.fold_in(key, i), views) for i in range(seeds)]
+    for sp in world.SPECIES:
+        for pose in world.PRIOR_TRAIN.poses_of(sp):
+            imgs = []
+            for i in range(seeds):
+                m = world.make_creature(sp, pose, seed=world.PRIOR_TRAIN.seed_start + i, target_faces=2500)
+                V, F = jnp.asarray(m.vertices, jnp.float32), jnp.asarray(m.faces, jnp.int32)
+                cams, lights = cams_of[i]
+                st = render.plan_capacity(V, F, cams, resolution=res, headroom=2.0)
+                imgs.append(np.asarray(render.render(V, F, cams, resolution=res, lights=lights, background="white", settings=st).rgb) * 2 - 1)
+            out[(sp, pose)] = np.stack(imgs).astype(np.float32)
+    return out
 
 
 def _save(path: Path, tree) -> None:
@@ -55,7 +73,7 @@ def _data(a, res):
         z = np.load(path)
         return {tuple(k.split("|")): z[k] for k in z.files}
     t0 = time.perf_counter()
-    data = probe.render_set(a.seeds, a.views, res, jax.random.PRNGKey(a.data_seed))
+    data = render_set(a.seeds, a.views, res, jax.random.PRNGKey(a.data_seed))
     np.savez(path, **{f"{sp}|{pose}": v for (sp, pose), v in data.items()})
     print(f"rendered {sum(v.shape[0] * v.shape[1] for v in data.values())} images in {time.perf_counter() - t0:.0f} s", flush=True)
     return data
