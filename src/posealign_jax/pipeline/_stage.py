@@ -61,7 +61,8 @@ PROMPT_AXIS = "prompts"
 #: Columns of ``StageState.history``.
 HISTORY_COLUMNS = ("total", "guidance", "regularizer")
 #: Stage I's Laplacian coordinates are mass-normalised to a mesh of this many vertices (``laplacian_mass_scale``):
-#: the size of a typical mesh of the paper's, so that its learning rate keeps its meaning.
+#: a typical research mesh (our choice; the paper states no size), on which the paper's learning rate keeps the
+#: meaning it had for unnormalised coordinates.
 LAPLACIAN_REFERENCE_VERTICES = 5000
 #: How often one step may be retried with larger renderer buffers.
 MAX_OVERFLOW_RETRIES = 4
