@@ -21,7 +21,7 @@ from pathlib import Path
 from flax import serialization
 
 from posealign_jax import priors as ppriors
-from posealign_jax.models import save_unet
+from posealign_jax.models import save_unet, with_attention_positions
 
 SHIPPED_TINY = Path(ppriors.__file__).parent / "weights" / "tiny"
 
@@ -41,9 +41,13 @@ def main(argv=None) -> int:
     if a.out.exists():
         p.error(f"{a.out} exists")
     base = ppriors.load(a.base)
-    params = serialization.from_bytes(base.unet.params, a.params.read_bytes())
+    raw = a.params.read_bytes()
+    template = base.unet
+    if b"to_q_pos" in raw:  # a run with --positions: the U-Net has the attention position terms
+        template = with_attention_positions(template)
+    params = serialization.from_bytes(template.params, raw)
     shutil.copytree(Path(a.base), a.out)
-    save_unet(a.out / "unet", dataclasses.replace(base.unet, params=params))
+    save_unet(a.out / "unet", dataclasses.replace(template, params=params))
     manifest = json.loads((a.out / "MANIFEST.json").read_text())
     manifest["files"] = {f: sha256(a.out / f) for f in manifest["files"]}
     manifest["status"] = "trial"

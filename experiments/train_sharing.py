@@ -36,7 +36,7 @@ from flax import serialization
 
 from posealign_jax import priors as ppriors
 from posealign_jax import render
-from posealign_jax.models import Reference
+from posealign_jax.models import Reference, with_attention_positions
 
 import probe_bundle  # noqa: E402  (this folder)
 import sharing_sampling as ss  # noqa: E402
@@ -90,6 +90,9 @@ def main(argv=None) -> int:
     p.add_argument("--data-seed", type=int, default=123)
     p.add_argument("--reference-fraction", type=float, default=0.5)
     p.add_argument("--ratio", type=float, default=0.5, help="the reference is noised to floor(ratio * t)")
+    p.add_argument("--positions", action="store_true",
+                   help="switch on the U-Net's attention position terms (zero at the start) and train them too")
+    p.add_argument("--pos-lr", type=float, default=1e-3, help="learning rate of the attention position terms")
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--eval-n", type=int, default=16)
     p.add_argument("--resume", action="store_true")
@@ -100,6 +103,8 @@ def main(argv=None) -> int:
     a.out.mkdir(parents=True, exist_ok=True)
     tiny = ppriors.load("tiny")
     unet, schedule, t5, evaluator = tiny.unet, tiny.schedule, tiny.text_encoder, tiny.evaluator
+    if a.positions:
+        unet = with_attention_positions(unet)
     res = int(evaluator.config.resolution)
     data = _data(a, res)
     caps = {sp: list(world.captions_for(sp)) for sp in world.SPECIES}
@@ -125,7 +130,11 @@ def main(argv=None) -> int:
             txt.append(states[world.SPECIES.index(sp) * ncap + r.integers(ncap)] if r.random() > 0.1 else empty)
         return jnp.asarray(np.stack(x)), jnp.asarray(np.stack(xr)), jnp.asarray(np.stack(txt)), bool(r.random() < a.reference_fraction)
 
-    opt = optax.adam(a.lr)
+    def label(path, _):
+        return "pos" if any(getattr(k, "key", None) in ("to_q_pos", "to_k_pos") for k in path) else "rest"
+
+    labels = jax.tree_util.tree_map_with_path(label, unet.params)
+    opt = optax.multi_transform({"rest": optax.adam(a.lr), "pos": optax.adam(a.pos_lr)}, labels)
     state = {"params": unet.params, "opt": opt.init(unet.params), "ema": unet.params, "step": 0}
     ckpt = a.out / "checkpoint.msgpack"
     if a.resume and ckpt.exists():
@@ -148,26 +157,34 @@ def main(argv=None) -> int:
         # use_ref is static: a lax.cond between the two branches made the step 15-30x slower on XLA:CPU
         ref = Reference(x=xr_t, t=t_ref.astype(jnp.float32), text_states=txt) if use_ref else None
         out = net(x_t, t.astype(jnp.float32), txt, reference=ref)
-        return jnp.mean((out[..., :3] - eps) ** 2)
+        per = jnp.mean((out[..., :3] - eps) ** 2, axis=(1, 2, 3))
+        high = t >= T // 2
+        # the mean over the batch, and the mean of the high-noise half (where a reference's layout helps most)
+        return per.mean(), jnp.sum(per * high) / jnp.maximum(high.sum(), 1)
 
     @partial(jax.jit, static_argnames=("use_ref",))
     def step_fn(st, x, xr, txt, key, use_ref):
-        loss, g = jax.value_and_grad(loss_fn)(st["params"], x, xr, txt, key, use_ref)
+        (loss, high), g = jax.value_and_grad(loss_fn, has_aux=True)(st["params"], x, xr, txt, key, use_ref)
         upd, opt_state = opt.update(g, st["opt"], st["params"])
         params = optax.apply_updates(st["params"], upd)
         ema = jax.tree_util.tree_map(lambda e, q: a.ema * e + (1 - a.ema) * q, st["ema"], params)
-        return {"params": params, "opt": opt_state, "ema": ema, "step": st["step"] + 1}, loss
+        return {"params": params, "opt": opt_state, "ema": ema, "step": st["step"] + 1}, (loss, high)
 
     t0, start = time.perf_counter(), int(state["step"])
     while int(state["step"]) < a.steps:
         s = int(state["step"])
         x, xr, txt, use_ref = batch(s)
-        state, loss = step_fn(state, x, xr, txt, jax.random.PRNGKey(s), use_ref)
-        hist.append([s, float(loss), use_ref])
+        state, (loss, high) = step_fn(state, x, xr, txt, jax.random.PRNGKey(s), use_ref)
+        hist.append([s, float(loss), use_ref, float(high)])
         done = int(state["step"])
         if done % 25 == 0:
-            rec = hist[-25:]
-            print(f"step {done}: loss {np.mean([h[1] for h in rec]):.4f} ({(time.perf_counter() - t0) / (done - start):.2f} s/step)", flush=True)
+            rec = hist[-50:]
+            def mean(col, ref):
+                v = [h[col] for h in rec if h[2] == ref and len(h) > 3]
+                return np.mean(v) if v else float("nan")
+            print(f"step {done}: loss {np.mean([h[1] for h in rec[-25:]]):.4f}; last 50, with / without the reference: "
+                  f"all t {mean(1, True):.4f} / {mean(1, False):.4f}, t >= T/2 {mean(3, True):.4f} / {mean(3, False):.4f} "
+                  f"({(time.perf_counter() - t0) / (done - start):.2f} s/step)", flush=True)
         if done % a.checkpoint_every == 0 or done == a.steps:
             _save(ckpt, state)
             hist_path.write_text(json.dumps(hist))

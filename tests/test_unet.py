@@ -30,6 +30,7 @@ from posealign_jax.models import (
     unet_from_state_dict,
     unet_param_shapes,
     unet_state_dict,
+    with_attention_positions,
 )
 from posealign_jax.models._attention import _query_chunk, _softmax_attention, _two_set_attention
 from posealign_jax.models._checkpoint import read_safetensors, write_safetensors
@@ -619,3 +620,42 @@ def test_log_bias_is_traced_not_static(shared):
     outs = [case.ours(Sharing(log_bias=b))[0] for b in (0.5, -0.5)]
     assert jit_shared._cache_size() - before <= 1
     assert rel_err(outs[0], outs[1]) > 1e-4
+
+
+# --- the project's extension: position-aware attention (tiny priors) -----------------------------------------
+
+
+def test_attention_positions_start_as_the_network_without_them_and_round_trip(tmp_path):
+    plain = unet_from_config(SHARE_SMALL, key=jax.random.key(3))
+    assert "attention_positions" not in plain.config.to_diffusers()  # a diffusers config stays one
+    pos = with_attention_positions(plain)
+    names = set(unet_state_dict(pos)) - set(unet_state_dict(plain))
+    assert names and all(n.endswith(("to_q_pos.weight", "to_k_pos.weight")) for n in names)
+    assert len(names) == 2 * len(plain.attention_layers)
+    args = inputs(SHARE_SMALL, seed=4)
+    assert np.array_equal(jit_forward(pos, *args), jit_forward(plain, *args))  # zero terms: the same network
+    again = load_unet(save_unet(tmp_path / "snap", pos))
+    assert again.config.attention_positions and again.config == pos.config
+    # trained (here: random) position terms change what attention computes
+    rng = np.random.default_rng(0)
+    moved = jax.tree_util.tree_map_with_path(
+        lambda p, v: jnp.asarray(rng.standard_normal(v.shape), v.dtype)
+        if any(getattr(k, "key", None) in ("to_q_pos", "to_k_pos") for k in p) else v,
+        pos.params,
+    )
+    assert rel_err(jit_forward(dataclasses.replace(pos, params=moved), *args), jit_forward(plain, *args)) > 1e-3
+    with pytest.raises(ValueError, match="attention_positions"):
+        unet_from_config({**SHARE_SMALL, "attention_positions": "yes"}, key=jax.random.key(0))
+
+
+def test_position_code_tells_every_token_apart_below_the_grids_nyquist_rate():
+    from posealign_jax.models._unet_blocks import position_code
+
+    for h, w, c in ((16, 16, 64), (8, 8, 96), (4, 6, 30)):
+        code = position_code(h, w, c)
+        assert code.shape == (h * w, c) and np.all(np.abs(code) <= 1)
+        d = np.linalg.norm(code[:, None] - code[None], axis=-1)
+        assert d[~np.eye(h * w, dtype=bool)].min() > 0.1
+        # neighbouring rows differ by at most a quarter cycle in the fastest channel pair
+        grid = code[:, : c // 4].reshape(h, w, -1)
+        assert np.abs(np.diff(grid, axis=0)).max() <= 2 * np.sin(np.pi / 4) + 1e-6

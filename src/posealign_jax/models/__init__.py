@@ -15,7 +15,8 @@ Public names, grouped:
   ``LPIPS_MIN_SIZE``, ``load_lpips``, ``lpips_distance``.
 - IF U-Net with reference-shared attention (``_unet.py``, ``_unet_blocks.py``, ``_unet_config.py``, ``_attention.py``):
   ``UNet``, ``UNetConfig``, ``Reference``, ``Sharing``, ``unet_from_config``, ``unet_from_state_dict``,
-  ``unet_param_shapes``, ``unet_state_dict``, ``load_unet``, ``save_unet``.
+  ``unet_param_shapes``, ``unet_state_dict``, ``load_unet``, ``save_unet``, ``with_attention_positions`` (the
+  project's extension for the tiny priors: position-aware attention).
 - The U-Net's 3×3 convolution by Winograd F(2,3) tiles (``_conv.py``; benchmarks and probes time them):
   ``WinogradPlan``, ``winograd_plan``, ``banded_plan``, ``winograd_conv3x3``, ``winograd_input_tiles``,
   ``winograd_output_tiles``, ``WINOGRAD_GG``, ``winograd_plan_rule`` (swaps the plan rule within a block).
@@ -43,6 +44,7 @@ from ._unet import (
     unet_from_state_dict,
     unet_param_shapes,
     unet_state_dict,
+    with_attention_positions,
 )
 
 __all__ = [
@@ -59,7 +61,7 @@ __all__ = [
     "LPIPS", "LPIPSWeightsError", "LPIPS_MIN_SIZE", "load_lpips", "lpips_distance",
     # U-Net
     "Reference", "Sharing", "UNet", "UNetConfig", "load_unet", "save_unet", "unet_from_config", "unet_from_state_dict",
-    "unet_param_shapes", "unet_state_dict",
+    "unet_param_shapes", "unet_state_dict", "with_attention_positions",
     # Winograd convolution
     "WINOGRAD_GG", "WinogradPlan", "banded_plan", "winograd_conv3x3", "winograd_input_tiles", "winograd_output_tiles",
     "winograd_plan", "winograd_plan_rule",

@@ -43,6 +43,7 @@ __all__ = [
     "unet_from_state_dict",
     "unet_state_dict",
     "unet_param_shapes",
+    "with_attention_positions",
 ]
 
 WEIGHTS_STEM = "diffusion_pytorch_model"
@@ -204,8 +205,9 @@ def unet_from_config(
     """A U-Net with random weights for a diffusers config dict or ``UNetConfig``, drawn as PyTorch initialises.
 
     Linear and conv weights and biases ~ U(±1/√fan_in) (torch's default), norms weight 1 / bias 0, the pooling's
-    positional embedding ~ N(0, 1/D). The draw is a NumPy generator seeded from ``key``: building the parameters
-    needs no compiled forward pass (XLA's compile of a jitted ``init`` is slow on CPU).
+    positional embedding ~ N(0, 1/D), the attention position terms (``attention_positions``) zero. The draw is a
+    NumPy generator seeded from ``key``: building the parameters needs no compiled forward pass (XLA's compile of
+    a jitted ``init`` is slow on CPU).
     """
     config = _as_config(config)
     dt = validate_dtype(dtype)
@@ -215,7 +217,9 @@ def unet_from_config(
     for path in sorted(abstract):
         shape, leaf, parent = tuple(abstract[path].shape), path[-1], path[:-1]
         kernel = abstract.get((*parent, "kernel"))
-        if leaf == "positional_embedding":
+        if parent and parent[-1] in ("to_q_pos", "to_k_pos"):
+            value = np.zeros(shape)  # the position terms start at zero: the network starts as without them
+        elif leaf == "positional_embedding":
             value = rng.standard_normal(shape) / math.sqrt(shape[-1])
         elif kernel is not None and leaf in ("kernel", "bias"):
             fan_in = math.prod(kernel.shape[:-1])
@@ -228,6 +232,23 @@ def unet_from_config(
         for m in parent:
             node = node.setdefault(m, {})
         node[leaf] = jnp.asarray(value.astype(dt))
+    return UNet(config, flax.core.freeze(nested))
+
+
+def with_attention_positions(unet: UNet) -> UNet:
+    """``unet`` with ``attention_positions`` switched on: every weight kept, the new position terms zero.
+
+    The result computes exactly what ``unet`` computes until the position terms are trained (a fine-tune of an
+    existing prior toward position-aware attention starts from the prior itself).
+    """
+    config = dataclasses.replace(unet.config, attention_positions=True)
+    old = _flat(unet.params)
+    nested: dict[str, Any] = {}
+    for path, leaf in _flat(_abstract_params(config)).items():
+        node = nested
+        for m in path[:-1]:
+            node = node.setdefault(m, {})
+        node[path[-1]] = old[path] if path in old else jnp.zeros(leaf.shape, unet.dtype)
     return UNet(config, flax.core.freeze(nested))
 
 

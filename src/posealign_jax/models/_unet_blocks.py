@@ -145,6 +145,25 @@ class ResnetBlock(nn.Module):
         return out if self.output_scale_factor == 1.0 else out / self.output_scale_factor
 
 
+def position_code(height: int, width: int, channels: int) -> np.ndarray:
+    """A fixed 2-D sinusoidal position code, ``(height · width, channels)`` in row-major token order.
+
+    Half the channels code the row, half the column, as sin/cos pairs of ``channels // 4`` frequencies spaced
+    geometrically from half a cycle across the grid to a cycle per 4 tokens (nothing above the grid's Nyquist
+    rate). Channels left over when ``channels`` is not a multiple of 4 are zero.
+    """
+    n = max(channels // 4, 1)
+    top = max(min(height, width) / 4.0, 0.5)
+    freqs = 0.5 * (top / 0.5) ** (np.arange(n) / max(n - 1, 1))  # cycles across the grid
+    ys, xs = np.meshgrid((np.arange(height) + 0.5) / height, (np.arange(width) + 0.5) / width, indexing="ij")
+    parts = []
+    for u in (ys.ravel(), xs.ravel()):
+        ang = 2 * np.pi * u[:, None] * freqs[None, :]
+        parts += [np.sin(ang), np.cos(ang)]
+    code = np.concatenate(parts, axis=1)[:, :channels]
+    return np.pad(code, ((0, 0), (0, channels - code.shape[1]))).astype(np.float32)
+
+
 class AddedKVAttention(nn.Module):
     """diffusers' ``Attention`` with ``added_kv_proj_dim`` run by ``AttnAddedKVProcessor``, plus reference sharing.
 
@@ -160,6 +179,7 @@ class AddedKVAttention(nn.Module):
     cross_norm: bool
     layer: str  # the diffusers module path, e.g. "down_blocks.1.attentions.0"
     level: int
+    positions: bool = False  # UNetConfig.attention_positions
 
     @nn.compact
     def __call__(
@@ -178,8 +198,13 @@ class AddedKVAttention(nn.Module):
         def heads(y: Array) -> Array:
             return y.reshape(y.shape[0], y.shape[1], self.heads, self.dim_head).transpose(0, 2, 1, 3)
 
-        q = heads(nn.Dense(inner, name="to_q")(h))
-        k = heads(nn.Dense(inner, name="to_k")(h))
+        q_in, k_in = nn.Dense(inner, name="to_q")(h), nn.Dense(inner, name="to_k")(h)
+        if self.positions:  # queries and keys also see where their token is (the same code for the reference)
+            code = jnp.asarray(position_code(hgt, wid, c), h.dtype)
+            zeros = nn.initializers.zeros
+            q_in = q_in + nn.Dense(inner, use_bias=False, kernel_init=zeros, name="to_q_pos")(code)
+            k_in = k_in + nn.Dense(inner, use_bias=False, kernel_init=zeros, name="to_k_pos")(code)
+        q, k = heads(q_in), heads(k_in)
         v = heads(nn.Dense(inner, name="to_v")(h))
         k_txt = heads(nn.Dense(inner, name="add_k_proj")(text))
         v_txt = heads(nn.Dense(inner, name="add_v_proj")(text))
@@ -231,6 +256,7 @@ class _BlockBase(nn.Module):
             cross_norm=c.cross_attention_norm == "group_norm",
             layer=path,
             level=level,
+            positions=c.attention_positions,
             name=name,
         )
 

@@ -19,6 +19,9 @@ MID_BLOCK_TYPES = ("UNetMidBlock2DSimpleCrossAttn",)
 #: diffusers' ``get_activation`` names implemented here.
 ACTIVATION_NAMES = ("silu", "swish", "gelu", "mish", "relu")
 
+#: Options of this port that diffusers does not have, with their defaults (see ``UNetConfig.attention_positions``).
+_EXTENSIONS: dict[str, Any] = {"attention_positions": False}
+
 # diffusers 0.43 defaults of every UNet2DConditionModel.__init__ argument.
 _DIFFUSERS_DEFAULTS: dict[str, Any] = {
     "sample_size": None,
@@ -145,6 +148,11 @@ class UNetConfig:
     conv_out_kernel: int
     center_input_sample: bool
     sample_size: int | tuple[int, int] | None
+    #: posealign extension, not a diffusers option (default off, absent from diffusers configs): the attention
+    #: layers add a learned projection of a fixed 2-D sinusoidal position code to their image queries and keys
+    #: (``to_q_pos`` / ``to_k_pos``, zero-initialised), so that attention — and reference sharing — can match
+    #: positions as well as content. Used by the embedded tiny priors only.
+    attention_positions: bool = False
 
     @property
     def num_levels(self) -> int:
@@ -169,12 +177,16 @@ class UNetConfig:
     @classmethod
     def from_diffusers(cls, config: Mapping[str, Any]) -> UNetConfig:
         """Parse a diffusers ``UNet2DConditionModel`` config dict; ValueError naming any unsupported option."""
-        unknown = sorted(k for k in config if not k.startswith("_") and k not in _DIFFUSERS_DEFAULTS)
+        unknown = sorted(
+            k for k in config if not k.startswith("_") and k not in _DIFFUSERS_DEFAULTS and k not in _EXTENSIONS
+        )
         if unknown:
             raise ValueError(f"unknown U-Net config option(s) {', '.join(map(repr, unknown))}")
         if config.get("_class_name", "UNet2DConditionModel") != "UNet2DConditionModel":
             raise ValueError(f"U-Net config _class_name={config['_class_name']!r}: only UNet2DConditionModel is supported")
-        c = {**_DIFFUSERS_DEFAULTS, **{k: v for k, v in config.items() if not k.startswith("_")}}
+        c = {**_DIFFUSERS_DEFAULTS, **_EXTENSIONS, **{k: v for k, v in config.items() if not k.startswith("_")}}
+        if not isinstance(c["attention_positions"], bool):
+            raise ValueError(f"U-Net config option 'attention_positions'={c['attention_positions']!r}: expected a bool")
         for name, allowed in _FIXED.items():
             if c[name] not in allowed:
                 raise ValueError(
@@ -264,6 +276,7 @@ class UNetConfig:
             conv_out_kernel=int(c["conv_out_kernel"]),
             center_input_sample=bool(c["center_input_sample"]),
             sample_size=tuple(sample) if isinstance(sample, (list, tuple)) else sample,
+            attention_positions=c["attention_positions"],
         )
 
     def to_diffusers(self) -> dict[str, Any]:
@@ -274,4 +287,6 @@ class UNetConfig:
             d[f.name] = list(v) if isinstance(v, tuple) else v
         d["mid_block_only_cross_attention"] = None
         d["only_cross_attention"] = False
+        if not self.attention_positions:  # a diffusers config stays exactly a diffusers config
+            del d["attention_positions"]
         return d
