@@ -26,6 +26,7 @@ from pathlib import Path
 
 from . import cli
 from .metrics import format_table
+from .pipeline import ACCELERATORS, REFERENCE_MODELS, format_plan, plan_job, write_plan
 from .pipeline import DEFAULT_PROMPTS, PRESETS, Job, JobError, prompt_slugs, run_job, slugify  # noqa: F401 (slugs: the folder names)
 from .priors import TrialPriorsWarning
 
@@ -107,6 +108,16 @@ def _parser() -> argparse.ArgumentParser:
         "bundle's CLIP (or a given --clip folder); 0 skips it (default: 180)")
     add("--evaluator-views", type=int, default=16, metavar="N",
         help="views judged by the tiny evaluator in metrics.json; 0 skips it (default: 16)")
+    add("--plan", action="store_true",
+        help="plan instead of running: build both stages' steps from the models' config files alone (no weight is "
+        "read), print their memory, FLOPs and projected time on --accelerator, write OUT/plan.json; --model/--clip "
+        "may also name the shipped configurations " + " and ".join(repr(k) for k in REFERENCE_MODELS))
+    add("--accelerator", default="h100-sxm", choices=list(ACCELERATORS), metavar="CARD",
+        help="--plan: the card to project onto: " + ", ".join(ACCELERATORS) + " (default: h100-sxm)")
+    add("--dtype", default="float32", choices=("float32", "float16", "bfloat16"),
+        help="--plan: the models' parameter dtype (default: float32)")
+    add("--force", action="store_true",
+        help="run even when the up-front memory check says a step cannot fit this machine")
     add("--quiet", action="store_true", help="no progress bars")
     add("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # testing: interrupt after N steps in all
     return p
@@ -135,10 +146,17 @@ def main(argv: list[str] | None = None, *, systems: dict | None = None) -> int:
         if args.stop_after is not None and args.stop_after < 0:
             raise cli.UsageError(f"--stop-after {args.stop_after}: give a non-negative number of steps")
         command = ["python", "-m", TOOL, *(sys.argv[1:] if argv is None else argv)]
+        if args.plan:
+            return _plan(args, command)
+        if args.dtype != "float32":
+            raise cli.UsageError("--dtype applies to --plan; a run loads the models in float32")
+        if args.model in REFERENCE_MODELS or args.clip in REFERENCE_MODELS:
+            raise cli.UsageError(f"--model/--clip {args.model if args.model in REFERENCE_MODELS else args.clip}: a shipped "
+                                 "configuration for --plan only; to run, give the snapshot's folder")
         with cli.print_warnings(PROG, TrialPriorsWarning):
             result = run_job(job_from_args(args), args.out, resume=args.resume, overwrite=args.overwrite,
                              progress=not args.quiet, log=lambda line: print(line, file=sys.stderr), command=command,
-                             systems=systems, stop_after=args.stop_after)
+                             systems=systems, stop_after=args.stop_after, force=args.force)
         if result.stopped_after is not None:
             print(f"stopped after {result.stopped_after} steps (--stop-after); continue with --resume", file=sys.stderr)
             return 0
@@ -152,6 +170,18 @@ def main(argv: list[str] | None = None, *, systems: dict | None = None) -> int:
 
     return cli.run_main(PROG, body, errors=(JobError,),
                         interrupted="interrupted; continue with --resume (checkpoints are in OUT/checkpoints)")
+
+
+def _plan(args, command) -> int:
+    """``--plan``: print the plan and write OUT/plan.json (an existing plan.json is replaced, nothing else)."""
+    with cli.print_warnings(PROG, TrialPriorsWarning):
+        plan = plan_job(job_from_args(args), accelerator=args.accelerator, dtype=args.dtype,
+                        log=lambda line: None if args.quiet else print(line, file=sys.stderr))
+    plan["command"] = command
+    target = write_plan(args.out, plan)
+    print(format_plan(plan))
+    print(f"wrote {target}")
+    return 0
 
 
 if __name__ == "__main__":

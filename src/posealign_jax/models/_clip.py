@@ -28,6 +28,7 @@ from ._init import init_params
 from ._tokenizers import CLIPTokenizer, load_clip_tokenizer
 
 __all__ = [
+    "abstract_clip",
     "CLIP",
     "CLIPConfig",
     "CLIPTextConfig",
@@ -481,6 +482,13 @@ def _abstract_params(config: CLIPConfig) -> Any:
     ids = jax.ShapeDtypeStruct((1, c.text.max_position_embeddings), jnp.int32)
     pix = jax.ShapeDtypeStruct((1, c.vision.image_size, c.vision.image_size, c.vision.num_channels), jnp.float32)
     return jax.eval_shape(lambda k, i, p: CLIPModule(c).init(k, i, p)["params"], jax.random.key(0), ids, pix)
+
+
+def abstract_clip(config: CLIPConfig | Mapping[str, Any], *, dtype: Any = jnp.float32) -> CLIP:
+    """A ``CLIP`` whose parameters are ``jax.ShapeDtypeStruct`` s of ``dtype`` (planning; no weights)."""
+    config = config if isinstance(config, CLIPConfig) else clip_config_from_dict(config)
+    dt = validate_dtype(dtype)
+    return CLIP(jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, dt), _abstract_params(config)), config)
 
 
 def _flat(tree: Any) -> dict[tuple[str, ...], Any]:

@@ -30,6 +30,7 @@ from ._init import init_params
 from ._tokenizers import T5Tokenizer, load_t5_tokenizer
 
 __all__ = [
+    "abstract_t5",
     "T5Config",
     "T5Encoder",
     "load_t5",
@@ -334,6 +335,13 @@ def _flat(tree: Any) -> dict[tuple[str, ...], Any]:
 def _abstract_params(config: T5Config) -> Any:
     ids = jax.ShapeDtypeStruct((1, 2), jnp.int32)
     return jax.eval_shape(lambda k, i: T5EncoderModule(config).init(k, i, jnp.ones_like(i))["params"], jax.random.key(0), ids)
+
+
+def abstract_t5(config: T5Config | Mapping[str, Any], *, dtype: Any = jnp.float32) -> T5Encoder:
+    """A ``T5Encoder`` whose parameters are ``jax.ShapeDtypeStruct`` s of ``dtype`` (planning; no weights)."""
+    config = config if isinstance(config, T5Config) else t5_config_from_dict(config)
+    dt = validate_dtype(dtype)
+    return T5Encoder(jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, dt), _abstract_params(config)), config)
 
 
 def t5_state_dict_shapes(config: T5Config) -> dict[str, jax.ShapeDtypeStruct]:

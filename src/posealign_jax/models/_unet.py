@@ -44,6 +44,7 @@ __all__ = [
     "unet_state_dict",
     "unet_param_shapes",
     "with_attention_positions",
+    "abstract_unet",
 ]
 
 WEIGHTS_STEM = "diffusion_pytorch_model"
@@ -233,6 +234,14 @@ def unet_from_config(
             node = node.setdefault(m, {})
         node[leaf] = jnp.asarray(value.astype(dt))
     return UNet(config, flax.core.freeze(nested))
+
+
+def abstract_unet(config: UNetConfig | Mapping[str, Any], *, dtype: Any = jnp.float32) -> UNet:
+    """A ``UNet`` whose parameters are ``jax.ShapeDtypeStruct`` s of ``dtype``: for ``jax.jit(...).lower`` and
+    ``jax.eval_shape`` (memory and FLOP planning) without allocating or reading any weight."""
+    config = _as_config(config)
+    dt = validate_dtype(dtype)
+    return UNet(config, jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(a.shape, dt), _abstract_params(config)))
 
 
 def with_attention_positions(unet: UNet) -> UNet:

@@ -310,7 +310,7 @@ def _now() -> str:
 
 def run_job(job: Job, out_dir: str | os.PathLike, *, resume: bool = False, overwrite: bool = False, progress: bool = False,
             log: Callable[[str], None] | None = None, command: Sequence[str] | None = None, systems: dict | None = None,
-            stop_after: int | None = None) -> JobResult:
+            stop_after: int | None = None, force: bool = False) -> JobResult:
     """Run ``job`` into the folder ``out_dir``: Stage I (if the preset has one), then Stage II, every prompt in one vmap;
     then each prompt's meshes, pictures and metrics (the folder is described in this module's docstring).
 
@@ -320,7 +320,8 @@ def run_job(job: Job, out_dir: str | os.PathLike, *, resume: bool = False, overw
       progress: show progress bars on stderr. log: called with a line for each note to the user (resuming...).
       command: the command line recorded in config.json. systems: a dict in which Poisson systems are kept between
         jobs on one mesh in one process (each stage then compiles once). stop_after: end the job (status "stopped")
-        after this many steps of both stages together, as an interruption would.
+        after this many steps of both stages together, as an interruption would. force: skip the up-front memory
+        check (``_memory.py``) that refuses a step which cannot fit.
 
     Returns:
       a :class:`JobResult`; a prompt that stopped on a non-finite value is in ``failures`` (status "failed").
@@ -337,7 +338,8 @@ def run_job(job: Job, out_dir: str | os.PathLike, *, resume: bool = False, overw
     written: dict[str, Any] = {}
     try:
         return _run_job(job, out, resume=resume, overwrite=overwrite, progress=progress, log=log or (lambda line: None),
-                        command=command, systems=systems, stop_after=stop_after, t_start=t_start, written=written)
+                        command=command, systems=systems, stop_after=stop_after, t_start=t_start, written=written,
+                        force=force)
     except BaseException as exc:
         if "run_doc" in written:
             _mark_ended(out, written["run_doc"], exc)
@@ -388,7 +390,7 @@ def _check_memory(config: RunConfig, priors, emb: PromptEmbeddings, n_faces: int
 
 
 def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bool, log, command, systems, stop_after,
-             t_start: float, written: dict[str, Any]) -> JobResult:
+             t_start: float, written: dict[str, Any], force: bool = False) -> JobResult:
     """The job in a claimed OUT; ``written["run_doc"]`` is set once OUT/config.json says "running"."""
     prompts = list(job.prompts)
     mode, previous = inspect_out(out, overwrite=overwrite, resume=resume)
@@ -414,7 +416,10 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
         emb = embed_prompts(models.priors, prompts, config=config)
     except ValueError as err:
         raise JobError(str(err)) from None
-    _check_memory(config, models.priors, emb, mesh.n_faces, len(prompts), devices)
+    # the prompts are embedded: the text encoder (T5-XXL: 9.5 GB in half precision) is not needed again
+    models = dataclasses.replace(models, priors=dataclasses.replace(models.priors, text_encoder=None))
+    if not force:
+        _check_memory(config, models.priors, emb, mesh.n_faces, len(prompts), devices)
     slugs = prompt_slugs(prompts)
     settings_doc = {
         "format": FORMAT,
