@@ -44,7 +44,7 @@ def source_views(species: str, pose: str, n: int, *, seed: int, resolution: int)
     return np.asarray(img.rgb) * 2.0 - 1.0
 
 
-def make_sampler(unet, schedule, *, steps: int, ratio: float):
+def make_sampler(unet, schedule, *, steps: int, ratio: float, locality: float | None = None):
     abar = jnp.asarray(schedule.alphas_cumprod, jnp.float32)
     T = int(schedule.num_train_timesteps)
     stride = T // steps
@@ -66,7 +66,7 @@ def make_sampler(unet, schedule, *, steps: int, ratio: float):
             ref = Reference(x=jnp.concatenate([ref_x, ref_x]), t=jnp.full((2 * n,), t_ref, jnp.float32), text_states=texts)
             xx = jnp.concatenate([x, x])
             # use_ref is static: a lax.cond between the branches is many times slower on XLA:CPU
-            out = unet(xx, t2, texts, reference=ref, sharing=Sharing(log_bias=log_bias)) if use_ref else unet(xx, t2, texts)
+            out = unet(xx, t2, texts, reference=ref, sharing=Sharing(log_bias=log_bias, locality=locality)) if use_ref else unet(xx, t2, texts)
             e = out[..., :3]
             e = e[n:] + cfg * (e[:n] - e[n:])
             return ddpm_step(schedule, x, e, a, a_prev, jax.random.normal(k, x.shape)), None
@@ -85,6 +85,7 @@ def main(argv=None) -> int:
     p.add_argument("--bias", nargs="+", default=["none", "0", "2", "4"], help="'none' (no reference) or log-biases")
     p.add_argument("--cfg", type=float, default=7.5)
     p.add_argument("--ratio", type=float, default=0.5)
+    p.add_argument("--locality", type=float, default=None, help="Sharing.locality (sigma, in image widths)")
     p.add_argument("--n", type=int, default=16)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
@@ -100,7 +101,7 @@ def main(argv=None) -> int:
     noise = jax.random.normal(jax.random.PRNGKey(a.seed), x_ref0.shape)
     ids, mask = t5.tokenize([prompt_for(s) for s in a.species] + [""])
     states = jnp.asarray(t5.encode(ids, mask))
-    sample = make_sampler(unet, schedule, steps=a.steps, ratio=a.ratio)
+    sample = make_sampler(unet, schedule, steps=a.steps, ratio=a.ratio, locality=a.locality)
     pose_i = evaluator.config.poses.index(src_pose)
     ls, lp = classify(evaluator, (np.asarray(x_ref0) + 1) / 2)
     rows = [{"what": "source renders", "species_judged": evaluator.config.species[int(np.bincount(ls.argmax(-1)).argmax())],
@@ -113,7 +114,7 @@ def main(argv=None) -> int:
             x = sample(noise, x_ref0, states[si], states[-1], jnp.float32(a.cfg), jnp.float32(float(b) if use else 0.0), use,
                        jax.random.PRNGKey(a.seed + 7))
             ls, lp = classify(evaluator, (np.asarray(x) + 1.0) / 2.0)
-            row = {"species": sp, "sharing_bias": b, "cfg": a.cfg,
+            row = {"species": sp, "sharing_bias": b, "cfg": a.cfg, "locality": a.locality,
                    "species_accuracy": float(np.mean(ls.argmax(-1) == evaluator.config.species.index(sp))),
                    "pose_is_source": float(np.mean(lp.argmax(-1) == pose_i)),
                    "poses": {q: float(np.mean(lp.argmax(-1) == j)) for j, q in enumerate(evaluator.config.poses)},

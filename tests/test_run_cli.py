@@ -357,6 +357,16 @@ def test_a_step_that_cannot_fit_the_memory_is_refused_before_any_compile_or_writ
     assert _memory.check_memory([e], e.total) is None and "Stage 2" in _memory.check_memory([e], e.total - 1)
 
 
+def test_force_runs_past_the_up_front_memory_check(files, tmp_path, capsys, monkeypatch):
+    from posealign_jax.pipeline import _memory
+
+    monkeypatch.setattr(_memory, "available_memory", lambda: 2**20)  # 1 MiB: every step is refused
+    args = args_for(files["bundle"], files["mesh"], tmp_path / "forced", *STAGE1_ONLY, "--stop-after", "0")
+    assert main(args) == 2 and "needs at least" in one_error_line(capsys.readouterr().err)
+    assert main([*args, "--force"]) == 0
+    assert json.loads((tmp_path / "forced" / "config.json").read_text())["status"] == "stopped"
+
+
 def test_a_corrupt_checkpoint_is_refused_on_resume(stage1_run, files, capsys):
     out = files["root"] / "corrupt_checkpoint"
     shutil.copytree(stage1_run, out)

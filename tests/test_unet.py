@@ -314,6 +314,35 @@ def test_two_key_set_attention_equals_the_softmax_over_the_concatenated_keys():
     assert rel_err(_two_set_attention(q, k1, v1, k2, v2, scale=0.3, log_bias=jnp.float32(-jnp.inf)), alone) <= 10 * SAME_RTOL
 
 
+def test_locality_draws_each_target_token_from_the_reference_at_its_own_place():
+    from posealign_jax.models._attention import locality_bias
+
+    rng = np.random.default_rng(2)
+    h = w = 8
+    n = h * w
+    q = jnp.asarray(rng.standard_normal((1, 2, n, 4)), jnp.float32)
+    k1, v1 = (jnp.asarray(rng.standard_normal((1, 2, 5, 4)), jnp.float32) for _ in range(2))
+    k2 = jnp.zeros((1, 2, n, 4), jnp.float32)  # the reference's keys say nothing: only the prior can place it
+    v2 = jnp.broadcast_to(jnp.eye(n, dtype=jnp.float32)[None, None], (1, 2, n, n))  # value q: one-hot of q
+    v1p = jnp.zeros((1, 2, 5, n), jnp.float32)
+    got = _two_set_attention(q, k1, v1p, k2, v2, scale=0.5, log_bias=jnp.float32(3.0), bias2=locality_bias(h, w, 0.05))
+    assert np.array_equal(np.asarray(got.argmax(-1))[0, 0], np.arange(n))  # token p draws most from reference p
+    # chunked = unchunked with the bias, and a very wide prior = none
+    qq, kk1, vv1, kk2, vv2 = (jnp.asarray(rng.standard_normal(sh), jnp.float32) for sh in
+                              ((1, 2, 256, 8), (1, 2, 270, 8), (1, 2, 270, 8), (1, 2, 256, 8), (1, 2, 256, 8)))
+    b2 = locality_bias(16, 16, 0.1)
+    full = _two_set_attention(qq, kk1, vv1, kk2, vv2, scale=0.3, log_bias=jnp.float32(0.5), bias2=b2, chunk=256)
+    for chunk in (None, 64, 16):
+        got = _two_set_attention(qq, kk1, vv1, kk2, vv2, scale=0.3, log_bias=jnp.float32(0.5), bias2=b2, chunk=chunk)
+        assert rel_err(got, full) <= 10 * SAME_RTOL, chunk
+    wide = _two_set_attention(qq, kk1, vv1, kk2, vv2, scale=0.3, log_bias=jnp.float32(0.5), bias2=locality_bias(16, 16, 1e4))
+    plain = _two_set_attention(qq, kk1, vv1, kk2, vv2, scale=0.3, log_bias=jnp.float32(0.5))
+    assert rel_err(wide, plain) <= 1e-5
+    for bad in (0.0, -1.0, float("nan"), True, "0.1"):
+        with pytest.raises(ValueError, match="locality"):
+            Sharing(locality=bad)
+
+
 # --- completeness --------------------------------------------------------------------------------------------
 
 
@@ -448,8 +477,9 @@ def torch_adain(x, ref, eps=1e-5):
 class SharedAddedKVProcessor:
     """Torch reference for DESIGN §6 on a ``[target; reference]`` batch, written from the rule, not from our code."""
 
-    def __init__(self, *, share=True, adain_queries=True, adain_keys=True, log_bias=0.0):
+    def __init__(self, *, share=True, adain_queries=True, adain_keys=True, log_bias=0.0, locality=None):
         self.share, self.adain_queries, self.adain_keys, self.log_bias = share, adain_queries, adain_keys, log_bias
+        self.locality = locality
 
     def __call__(self, attn, hidden_states, encoder_hidden_states=None, attention_mask=None, **kwargs):
         residual = hidden_states
@@ -476,8 +506,12 @@ class SharedAddedKVProcessor:
             qt = torch_adain(q[:n], q[n:]) if self.adain_queries else q[:n]
             kh = torch_adain(k[:n], k[n:]) if self.adain_keys else k[:n]
             keys = torch.cat([kt[:n], kh, k[n:]], 2)
-            bias = torch.zeros(keys.shape[2])
-            bias[-h * w :] = self.log_bias
+            bias = torch.zeros(h * w, keys.shape[2])
+            bias[:, -h * w :] = self.log_bias
+            if self.locality is not None:  # a Gaussian in image widths between target row p and reference column q
+                yy, xx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+                pos = torch.stack([yy.flatten(), xx.flatten()], 1).float() / max(h, w)
+                bias[:, -h * w :] += -torch.cdist(pos, pos) ** 2 / (2 * self.locality**2)
             tgt = attend(qt, keys, torch.cat([vt[:n], v[:n], v[n:]], 2), bias)
         else:
             tgt = attend(q[:n], torch.cat([kt[:n], k[:n]], 2), torch.cat([vt[:n], v[:n]], 2))
@@ -528,10 +562,11 @@ def shared(built):
         ("share_small", {"adain_queries": True, "adain_keys": True, "log_bias": 0.0}),
         ("share_small", {"adain_queries": False, "adain_keys": False, "log_bias": 0.0}),
         ("share_small", {"adain_queries": True, "adain_keys": True, "log_bias": -1.5}),
+        ("share_small", {"adain_queries": True, "adain_keys": True, "log_bias": 1.0, "locality": 0.1}),
         # the XL topology's shared forward takes ~1 min to compile on this shared CPU: slow suite
         pytest.param("if_xl_tiny", {"adain_queries": True, "adain_keys": True, "log_bias": 0.0}, marks=pytest.mark.slow),
     ],
-    ids=["adain", "no_adain", "adain_logbias", "xl_tiny_adain"],
+    ids=["adain", "no_adain", "adain_logbias", "adain_locality", "xl_tiny_adain"],
 )
 def test_sharing_matches_torch_processor(shared, name, options):
     case = shared(name)

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from . import cli
 from .metrics import format_table
-from .pipeline import ACCELERATORS, REFERENCE_MODELS, format_plan, plan_job, write_plan
+from .pipeline import ACCELERATORS, REFERENCE_MODELS, check_plan_target, format_plan, plan_job, write_plan
 from .pipeline import DEFAULT_PROMPTS, PRESETS, Job, JobError, prompt_slugs, run_job, slugify  # noqa: F401 (slugs: the folder names)
 from .priors import TrialPriorsWarning
 
@@ -174,6 +174,7 @@ def main(argv: list[str] | None = None, *, systems: dict | None = None) -> int:
 
 def _plan(args, command) -> int:
     """``--plan``: print the plan and write OUT/plan.json (an existing plan.json is replaced, nothing else)."""
+    check_plan_target(args.out)
     with cli.print_warnings(PROG, TrialPriorsWarning):
         plan = plan_job(job_from_args(args), accelerator=args.accelerator, dtype=args.dtype,
                         log=lambda line: None if args.quiet else print(line, file=sys.stderr))

@@ -7,7 +7,11 @@ both. Reference sharing (StyleAligned, adapted): for the target batch, with the 
     Q̂ = AdaIN(Q, Q_ref),  K̂ = AdaIN(K, K_ref)
     out = softmax(Q̂ [K_txt, K̂, K_ref]ᵀ · scale + [0, 0, b]) [V_txt, V, V_ref]
 
-where ``b`` is the log-bias on the reference columns (StyleAligned's ``shared_score_shift``). AdaIN normalises each
+where ``b`` is the log-bias on the reference columns (StyleAligned's ``shared_score_shift``). With
+``Sharing.locality = σ`` (an option of this port, off by default) the reference columns also get a spatial prior,
+``b(p, q) = b − ‖p − q‖² / (2σ²)`` for a target token at grid position p and a reference token at q (positions in
+units of the image's width, so σ means the same at every level): each target token draws on the reference near the
+same place, which carries the reference's layout into a prior whose attention has no positional signal of its own. AdaIN normalises each
 (head, channel) over the image tokens: ``AdaIN(x, r) = (x − μ_x) / σ_x · σ_r + μ_r`` with
 ``σ = sqrt(var + 1e-5)`` and the unbiased variance (``torch.var``'s default, as StyleAligned computes it).
 A log-bias of ``−inf`` removes the reference columns *and* skips AdaIN, so the target's output is exactly its
@@ -25,7 +29,7 @@ import jax.numpy as jnp
 
 from posealign_jax._types import Array, Float
 
-__all__ = ["ADAIN_EPS", "Reference", "Sharing", "adain", "added_kv_attention", "shared_added_kv_attention"]
+__all__ = ["ADAIN_EPS", "Reference", "Sharing", "adain", "added_kv_attention", "locality_bias", "shared_added_kv_attention"]
 
 #: Epsilon inside AdaIN's standard deviation, ``sqrt(var + eps)``.
 ADAIN_EPS = 1e-5
@@ -56,6 +60,7 @@ class Sharing:
     levels: tuple[int, ...] | None = None
     layers: tuple[str, ...] | None = None
     log_bias: float | Float[Array, ""] = 0.0
+    locality: float | None = None
 
     def __post_init__(self):
         for field in ("adain_queries", "adain_keys"):
@@ -69,6 +74,12 @@ class Sharing:
             if isinstance(self.layers, str) or not all(isinstance(v, str) for v in self.layers):
                 raise ValueError(f"Sharing.layers must be a tuple of layer names or None, got {self.layers!r}")
             object.__setattr__(self, "layers", tuple(self.layers))
+        if self.locality is not None:
+            if isinstance(self.locality, bool) or not isinstance(self.locality, (int, float)) or not (
+                math.isfinite(self.locality) and self.locality > 0
+            ):
+                raise ValueError(f"Sharing.locality must be None or a positive number, got {self.locality!r}")
+            object.__setattr__(self, "locality", float(self.locality))
         if isinstance(self.log_bias, (int, float)):
             if math.isnan(self.log_bias) or self.log_bias == math.inf:
                 raise ValueError(f"Sharing.log_bias must be finite or -inf, got {self.log_bias!r}")
@@ -80,8 +91,16 @@ class Sharing:
 
 
 jax.tree_util.register_dataclass(
-    Sharing, data_fields=["log_bias"], meta_fields=["adain_queries", "adain_keys", "levels", "layers"]
+    Sharing, data_fields=["log_bias"], meta_fields=["adain_queries", "adain_keys", "levels", "layers", "locality"]
 )
+
+
+def locality_bias(height: int, width: int, sigma: float) -> Float[Array, "N N"]:
+    """``−‖p − q‖² / (2σ²)`` between the tokens of a ``height × width`` grid (row-major), positions in image widths."""
+    ys, xs = jnp.meshgrid(jnp.arange(height, dtype=jnp.float32), jnp.arange(width, dtype=jnp.float32), indexing="ij")
+    pos = jnp.stack([ys.ravel(), xs.ravel()], axis=1) / float(max(height, width))
+    d2 = jnp.sum((pos[:, None, :] - pos[None, :, :]) ** 2, axis=-1)
+    return -d2 / (2.0 * sigma * sigma)
 
 
 def adain(
@@ -172,8 +191,9 @@ def _two_set_attention(
     scale: float,
     log_bias: Float[Array, ""],
     chunk: int | None = None,
+    bias2: Float[Array, "N M2"] | None = None,
 ) -> Float[Array, "B h N d"]:
-    """``softmax([q k1ᵀ, q k2ᵀ + log_bias] · scale) [v1; v2]`` without concatenating the two key sets.
+    """``softmax([q k1ᵀ, q k2ᵀ + log_bias (+ bias2)] · scale) [v1; v2]`` without concatenating the two key sets.
 
     One softmax over both sets (float32), computed as ``(e1 v1 + e2 v2) / (Σe1 + Σe2)`` with a shared row maximum;
     the log-bias enters as a shift of the second set's exponent (``e2 = exp(s2 − (max − b))``), so a ``−inf`` bias
@@ -186,10 +206,12 @@ def _two_set_attention(
     q = q * jnp.asarray(scale, q.dtype)
     log_bias = jnp.asarray(log_bias, jnp.float32)
 
-    def combine(s1, s2, w1, w2, *, normalise_first):
+    def combine(s1, s2, w1, w2, *, normalise_first, extra=None):
         # normalise_first: as ``_attend`` (probabilities, then the products); else as the chunked path (products,
-        # then one division). A −inf bias gives e2 = 0 (the first set alone, up to rounding).
+        # then one division). A −inf bias gives e2 = 0 (the first set alone, up to rounding). ``extra``: bias2's rows.
         s1, s2 = s1.astype(jnp.float32), s2.astype(jnp.float32)
+        if extra is not None:
+            s2 = s2 + extra
         top = jnp.maximum(s1.max(axis=-1, keepdims=True), s2.max(axis=-1, keepdims=True) + log_bias)
         top = jax.lax.stop_gradient(top)
         e1, e2 = jnp.exp(s1 - top), jnp.exp(s2 - (top - log_bias))
@@ -205,13 +227,18 @@ def _two_set_attention(
     if chunk is None or chunk >= n:
         return combine(
             jnp.einsum("...nd,...md->...nm", q, k1), jnp.einsum("...nd,...md->...nm", q, k2), v1, v2,
-            normalise_first=True,
+            normalise_first=True, extra=bias2,
         )
     assert n % chunk == 0, f"query chunk {chunk} must divide the {n} queries"
+    rows = None if bias2 is None else bias2.reshape(n // chunk, chunk, m2)
 
     def one_head(args):
         qh, k1h, v1h, k2h, v2h = args
-        return jax.lax.map(lambda qc: combine(qc @ k1h.T, qc @ k2h.T, v1h, v2h, normalise_first=False), qh)
+        if rows is None:
+            return jax.lax.map(lambda qc: combine(qc @ k1h.T, qc @ k2h.T, v1h, v2h, normalise_first=False), qh)
+        return jax.lax.map(
+            lambda a: combine(a[0] @ k1h.T, a[0] @ k2h.T, v1h, v2h, normalise_first=False, extra=a[1]), (qh, rows)
+        )
 
     flat = lambda y: y.reshape(b * h, y.shape[2], d)  # noqa: E731
     out = jax.lax.map(one_head, (q.reshape(b * h, n // chunk, chunk, d), flat(k1), flat(v1), flat(k2), flat(v2)))
@@ -245,16 +272,25 @@ def shared_added_kv_attention(
     *,
     scale: float,
     sharing: Sharing,
+    grid: tuple[int, int] | None = None,
 ) -> Float[Array, "B h N d"]:
-    """The target's attention with the reference: keys ``[K_txt, AdaIN(K), K_ref]``, values ``[V_txt, V, V_ref]``."""
+    """The target's attention with the reference: keys ``[K_txt, AdaIN(K), K_ref]``, values ``[V_txt, V, V_ref]``.
+
+    ``grid``: the (height, width) of the image tokens, which ``sharing.locality`` needs (target and reference
+    tokens on the same grid)."""
     log_bias = jnp.asarray(sharing.log_bias, jnp.float32)
+    bias2 = None
+    if sharing.locality is not None:
+        if grid is None or grid[0] * grid[1] != q.shape[2] or q_ref.shape[2] != q.shape[2]:
+            raise ValueError(f"Sharing.locality needs the token grid of target and reference, got grid={grid}")
+        bias2 = locality_bias(grid[0], grid[1], sharing.locality)
 
     def shared():
         q_hat = adain(q, q_ref) if sharing.adain_queries else q
         k_hat = adain(k, k_ref) if sharing.adain_keys else k
         return _two_set_attention(
             q_hat, jnp.concatenate([k_txt, k_hat], axis=2), jnp.concatenate([v_txt, v], axis=2), k_ref, v_ref,
-            scale=scale, log_bias=log_bias,
+            scale=scale, log_bias=log_bias, bias2=bias2,
         )
 
     # a −inf bias means "no reference": then this is exactly the attention without one (no AdaIN, no reference

@@ -212,7 +212,8 @@ class AddedKVAttention(nn.Module):
         if sharing is not None and sharing.shares(self.layer, self.level):
             n = b // 2
             out_t = shared_added_kv_attention(
-                q[:n], k_txt[:n], v_txt[:n], k[:n], v[:n], q[n:], k[n:], v[n:], scale=scale, sharing=sharing
+                q[:n], k_txt[:n], v_txt[:n], k[:n], v[:n], q[n:], k[n:], v[n:], scale=scale, sharing=sharing,
+                grid=(hgt, wid),
             )
             if drop_reference:
                 out, x, b = out_t, x[:n], n

@@ -18,7 +18,7 @@ Public names, grouped:
   ``initialize_distributed``; one jitted step as the loop
   runs it (benchmarks time it): ``setup_stage``, ``plan_stage_raster``, ``StageShared``, ``stage_step``.
 - Planning (``_plan.py``): ``plan_job``, ``format_plan``, ``write_plan``, ``PLAN_FILE``, ``ACCELERATORS``, ``Accelerator``, ``EFFICIENCY``,
-  ``REFERENCE_MODELS``; ``lower_step`` (a stage's step lowered, not run: abstract models welcome).
+  ``REFERENCE_MODELS``; ``lower_step`` (a stage's step lowered, not run: abstract models welcome), ``step_inputs``.
 - Pictures of a run (``_outputs.py``): ``grid_views``, ``loss_plot``, ``picture_radius``, ``picture_settings``,
   ``render_grid``, ``turntable_gif``.
 - Drag (``_drag.py``, ``_drag_picture.py``): ``drag``, ``DragConfig``, ``DragResult``, ``DragError``,
@@ -42,7 +42,7 @@ from ._folder import CONFIG, TOOL, prompt_slugs, slugify
 from ._inputs import DEFAULT_FACES, DEFAULT_POSE, DEFAULT_SPECIES, JobError, load_clip_spec, load_models, load_source, load_tiny_spec
 from ._job import DEFAULT_PROMPTS, RECOMMENDED_SETTINGS, Job, JobResult, resolve_config, run_job
 from ._outputs import grid_views, loss_plot, picture_radius, picture_settings, render_grid, turntable_gif
-from ._plan import ACCELERATORS, EFFICIENCY, PLAN_FILE, REFERENCE_MODELS, Accelerator, format_plan, plan_job, write_plan
+from ._plan import ACCELERATORS, EFFICIENCY, PLAN_FILE, REFERENCE_MODELS, Accelerator, check_plan_target, format_plan, plan_job, write_plan
 from ._priors import Priors, PromptEmbeddings, embed_prompts, load_priors
 from ._run import RunResult, run, stage1, stage2, stage_key
 from ._stage import (
@@ -57,6 +57,7 @@ from ._stage import (
     laplacian_mass_scale,
     load_state,
     lower_step,
+    step_inputs,
     prompt_keys,
     run_stage,
     save_state,
@@ -81,7 +82,8 @@ __all__ = [
     "run", "run_stage", "save_state", "stage1", "stage2",
     "stage_key", "StageShared", "plan_stage_raster", "setup_stage", "stage_step",
     # planning
-    "ACCELERATORS", "Accelerator", "EFFICIENCY", "PLAN_FILE", "REFERENCE_MODELS", "format_plan", "lower_step", "plan_job",
+    "ACCELERATORS", "Accelerator", "EFFICIENCY", "PLAN_FILE", "REFERENCE_MODELS", "check_plan_target", "format_plan", "lower_step",
+    "plan_job", "step_inputs",
     "write_plan",
     # pictures
     "grid_views", "loss_plot", "picture_radius", "picture_settings", "render_grid", "turntable_gif",

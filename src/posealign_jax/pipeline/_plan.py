@@ -39,7 +39,7 @@ from ._inputs import JobError, load_source, needs
 from ._priors import Priors, PromptEmbeddings
 from ._stage import lower_step
 
-__all__ = ["ACCELERATORS", "Accelerator", "EFFICIENCY", "PLAN_FILE", "REFERENCE_MODELS", "format_plan", "plan_job", "write_plan"]
+__all__ = ["ACCELERATORS", "Accelerator", "EFFICIENCY", "PLAN_FILE", "REFERENCE_MODELS", "check_plan_target", "format_plan", "plan_job", "write_plan"]
 
 #: Fraction of the peak FLOP/s and bandwidth a step reaches in the roofline (a stated assumption, not a measurement).
 EFFICIENCY = 0.4
@@ -300,11 +300,9 @@ def format_plan(plan: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def write_plan(out: str | Path, plan: dict[str, Any]) -> Path:
-    """Write ``out/plan.json`` (``out`` created if needed). An existing plan.json is replaced only if a plan wrote
-    it; anything else there is left alone (JobError)."""
-    from .._io import write_json
-
+def check_plan_target(out: str | Path) -> Path:
+    """``out/plan.json`` if a plan may be written there (JobError otherwise): ``out`` is a folder or absent, and any
+    plan.json in it was written by a plan (nothing else a user made is replaced)."""
     out = Path(out)
     target = out / PLAN_FILE
     if out.exists() and not out.is_dir():
@@ -316,6 +314,15 @@ def write_plan(out: str | Path, plan: dict[str, Any]) -> Path:
             ours = False
         if not ours:
             raise JobError(f"{target} exists and was not written by --plan; choose another --out")
+    return target
+
+
+def write_plan(out: str | Path, plan: dict[str, Any]) -> Path:
+    """Write ``out/plan.json`` (``out`` created if needed), after :func:`check_plan_target`."""
+    from .._io import write_json
+
+    out = Path(out)
+    target = check_plan_target(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
         write_json(target, plan)

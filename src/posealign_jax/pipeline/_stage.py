@@ -552,21 +552,31 @@ def run_stage(
     )
 
 
-def lower_step(
+def step_inputs(
     mesh: Mesh, priors: Priors, prompts: PromptEmbeddings, *, config: StageConfig, system: PoissonSystem | None = None,
     key=0,
-):
-    """The stage's step for these prompts, lowered (``jax.stages.Lowered``) and not run: what :func:`run_stage`
-    compiles, with the same renderer buffers. ``priors`` may be abstract (``models.abstract_unet`` and friends:
-    ShapeDtypeStruct parameters), so that a step's memory and FLOPs can be planned without any weight."""
+) -> tuple[tuple, dict[str, Any]]:
+    """``(args, static)`` of the stage's first step as :func:`run_stage` calls ``_step(*args, **static)`` (the same
+    renderer buffers): what :func:`lower_step` lowers, and what a benchmark runs the compiled step on."""
     state, local, system, V0_32, F, V_init = _setup(
         mesh, prompts, config=config, key=jax.random.PRNGKey(key), init_vertices=None, system=system
     )
     resolution = _resolution(config, priors)
     settings = config.raster or _plan(config, V_init, np.asarray(mesh.faces), resolution)
     shared = _Shared(system=system, V0=V0_32, F=F, priors=priors.for_device())
-    return _step.lower(state, local, shared, config=_static_config(config), settings=settings, resolution=resolution,
-                       mesh=None)
+    return (state, local, shared), {"config": _static_config(config), "settings": settings, "resolution": resolution,
+                                    "mesh": None}
+
+
+def lower_step(
+    mesh: Mesh, priors: Priors, prompts: PromptEmbeddings, *, config: StageConfig, system: PoissonSystem | None = None,
+    key=0,
+):
+    """The stage's step for these prompts, lowered (``jax.stages.Lowered``) and not run: what :func:`run_stage`
+    compiles. ``priors`` may be abstract (``models.abstract_unet`` and friends: ShapeDtypeStruct parameters), so
+    that a step's memory and FLOPs can be planned without any weight."""
+    args, static = step_inputs(mesh, priors, prompts, config=config, system=system, key=key)
+    return _step.lower(*args, **static)
 
 
 def _unpad(state: StageState, n: int) -> StageState:
