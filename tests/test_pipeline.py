@@ -350,3 +350,20 @@ def test_four_device_sharded_run_equals_the_unsharded_one():
     line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT")][-1]
     err, moved, loss_err, compiles = map(float, line.split()[1:])
     assert moved > 0 and err <= SHARD_TOL and loss_err <= 1e-5 and compiles == 1, line
+
+
+def test_real_snapshots_load_and_run_in_half_precision(world, snapshots, tmp_path):
+    """``--dtype float16``: ``load_models`` converts real snapshots' weights; both stages run on them."""
+    root, clip_dir = snapshots
+    models = pl.load_models(str(root), str(clip_dir), need_diffusion=True, need_clip=True, dtype="float16")
+    p16 = models.priors
+    assert p16.unet.dtype == np.float16 and models.description["dtype"] == "float16"
+    assert {a.dtype for a in jax.tree_util.tree_leaves(p16.clip.params)} == {np.dtype(np.float16)}
+    emb = pl.embed_prompts(p16, ["a giraffe"], config=world["config"])
+    result = pl.run(world["mesh"], p16, ["a giraffe"], config=world["config"], system=world["system"])
+    assert result.stage2.steps_run == 2 and not result.failures and np.isfinite(result.vertices).all()
+    assert np.abs(result.vertices[0] - world["mesh"].vertices).max() > 0 and emb.cond.dtype == np.float32
+    with pytest.raises(pl.JobError, match="the tiny priors run in float32"):
+        pl.run_job(pl.Job(dtype="float16"), tmp_path / "tiny16")
+    with pytest.raises(pl.JobError, match="--dtype 'float8'"):
+        pl.run_job(pl.Job(dtype="float8"), tmp_path / "bad")

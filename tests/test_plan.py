@@ -74,7 +74,7 @@ def test_plan_refusals_are_one_line_and_come_before_any_compile(tmp_path, capsys
         ([*base, "--out", str(tmp_path / "x"), "--model", str(tmp_path)], "config.json is missing"),
         ([*base, "--out", str(tmp_path / "x"), "--devices", "zero"], "--devices"),
         (["--model", "if-i-xl", "--out", str(tmp_path / "y")], "for --plan only"),
-        (["--dtype", "float16", "--out", str(tmp_path / "y")], "--dtype applies to --plan"),
+        (["--dtype", "float16", "--out", str(tmp_path / "y")], "the tiny priors run in float32"),
     ]
     for argv, message in cases:
         assert main(argv) == 2, argv

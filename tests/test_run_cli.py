@@ -362,7 +362,7 @@ def test_force_runs_past_the_up_front_memory_check(files, tmp_path, capsys, monk
 
     monkeypatch.setattr(_memory, "available_memory", lambda: 2**20)  # 1 MiB: every step is refused
     args = args_for(files["bundle"], files["mesh"], tmp_path / "forced", *STAGE1_ONLY, "--stop-after", "0")
-    assert main(args) == 2 and "needs at least" in one_error_line(capsys.readouterr().err)
+    assert main(args) == 2 and "more than the 1.0 MiB available" in one_error_line(capsys.readouterr().err)
     assert main([*args, "--force"]) == 0
     assert json.loads((tmp_path / "forced" / "config.json").read_text())["status"] == "stopped"
 

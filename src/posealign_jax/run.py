@@ -85,6 +85,9 @@ def _parser() -> argparse.ArgumentParser:
     add("--sharing-bias", type=float, default=None, metavar="B",
         help="pose-aligned SDS: added to the target's attention scores on the reference's keys; > 0 weights the "
         f"reference (the source's pose) more (default: {_PAPER} 0)")
+    add("--sharing-locality", type=float, default=None, metavar="SIGMA",
+        help="pose-aligned SDS: a spatial prior on the reference's keys, each target pixel drawing on the reference "
+        f"within about SIGMA image widths of it (default: {_PAPER} off, the paper's sharing)")
     add("--stage1-lr", type=float, default=None, metavar="LR",
         help=f"Stage I's Adam learning rate (default: {_PAPER} the paper's 2e-5)")
     add("--stage2-lr", type=float, default=None, metavar="LR",
@@ -115,7 +118,7 @@ def _parser() -> argparse.ArgumentParser:
     add("--accelerator", default="h100-sxm", choices=list(ACCELERATORS), metavar="CARD",
         help="--plan: the card to project onto: " + ", ".join(ACCELERATORS) + " (default: h100-sxm)")
     add("--dtype", default="float32", choices=("float32", "float16", "bfloat16"),
-        help="--plan: the models' parameter dtype (default: float32)")
+        help="parameter dtype of real snapshots, for a run and for --plan (the tiny priors run in float32) (default: float32)")
     add("--force", action="store_true",
         help="run even when the up-front memory check says a step cannot fit this machine")
     add("--quiet", action="store_true", help="no progress bars")
@@ -125,9 +128,9 @@ def _parser() -> argparse.ArgumentParser:
 
 #: flags that are Job fields of the same name (the rest: prompts' default, --out, --resume/--overwrite, --quiet).
 JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "resolution",
-             "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "stage1_lr", "stage2_lr",
+             "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "sharing_locality", "stage1_lr", "stage2_lr",
              "regularizer_weight", "rotation_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
-             "evaluator_views")
+             "evaluator_views", "dtype")
 
 
 def job_from_args(args: argparse.Namespace) -> Job:
@@ -148,8 +151,6 @@ def main(argv: list[str] | None = None, *, systems: dict | None = None) -> int:
         command = ["python", "-m", TOOL, *(sys.argv[1:] if argv is None else argv)]
         if args.plan:
             return _plan(args, command)
-        if args.dtype != "float32":
-            raise cli.UsageError("--dtype applies to --plan; a run loads the models in float32")
         if args.model in REFERENCE_MODELS or args.clip in REFERENCE_MODELS:
             raise cli.UsageError(f"--model/--clip {args.model if args.model in REFERENCE_MODELS else args.clip}: a shipped "
                                  "configuration for --plan only; to run, give the snapshot's folder")

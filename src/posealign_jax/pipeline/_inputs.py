@@ -36,15 +36,16 @@ def load_tiny_spec(spec: str | os.PathLike, *, what: str):
         raise JobError(f"{what} {spec}: {err}") from None
 
 
-def load_clip_spec(spec: str, *, what: str = "--clip"):
-    """A CLIP, with its tokenizer, from 'tiny', a tiny bundle folder or a transformers snapshot folder."""
+def load_clip_spec(spec: str, *, what: str = "--clip", dtype: str = "float32"):
+    """A CLIP, with its tokenizer, from 'tiny', a tiny bundle folder or a transformers snapshot folder (the latter's
+    weights converted to ``dtype``)."""
     root = tiny_priors.bundle_root(spec)
     if root is not None:
         return load_tiny_spec(spec if spec == "tiny" else root, what=what).clip
     from ..models import load_clip
 
     try:
-        clip = load_clip(spec)
+        clip = load_clip(spec, dtype=dtype)
     except (FileNotFoundError, ValueError, OSError) as err:
         raise JobError(f"{what} {spec}: {err}") from None
     if clip.tokenizer is None:
@@ -153,8 +154,11 @@ class Models:
     score_clip: Any = None  # the CLIP of the metrics' CLIP score (the preset's, or one loaded only to score)
 
 
-def load_models(model: str, clip: str, *, need_diffusion: bool, need_clip: bool, score: bool = False) -> Models:
+def load_models(model: str, clip: str, *, need_diffusion: bool, need_clip: bool, score: bool = False,
+                dtype: str = "float32") -> Models:
     """Load the models a preset needs from 'tiny', tiny bundle folders or local snapshots (JobError on failure).
+
+    ``dtype``: the parameter dtype of real snapshots (the tiny priors always run in float32).
 
     ``score``: also load a CLIP for the CLIP score when the preset optimises without one — the tiny bundle's own CLIP
     when ``model`` is a tiny bundle and ``clip`` is left at 'tiny', or an explicitly given ``clip`` folder.
@@ -177,7 +181,7 @@ def load_models(model: str, clip: str, *, need_diffusion: bool, need_clip: bool,
             diffusion = Priors.from_tiny(tiny)
         else:
             try:
-                diffusion = load_priors(diffusion=model)
+                diffusion = load_priors(diffusion=model, dtype=dtype)
             except (FileNotFoundError, ValueError, OSError) as err:
                 raise JobError(f"--model {model}: {err}") from None
     clip_model, clip_path = None, None
@@ -187,14 +191,14 @@ def load_models(model: str, clip: str, *, need_diffusion: bool, need_clip: bool,
             b = bundle(clip_bundle, "--clip")
             clip_model, clip_path, tiny = b.clip, str(b.path), tiny or b
         else:
-            clip_model, clip_path = load_clip_spec(clip), str(Path(clip).resolve())
+            clip_model, clip_path = load_clip_spec(clip, dtype=dtype), str(Path(clip).resolve())
     score_clip, score_path = clip_model, clip_path
     if score and not need_clip and (model_bundle is not None or clip != "tiny"):
         if clip == "tiny" or bundle_root(clip) is not None:
             b = bundle(model_bundle if clip == "tiny" else str(bundle_root(clip)), "--clip")
             score_clip, score_path = b.clip, str(b.path)
         else:
-            score_clip, score_path = load_clip_spec(clip), str(Path(clip).resolve())
+            score_clip, score_path = load_clip_spec(clip, dtype=dtype), str(Path(clip).resolve())
     priors = Priors(unet=diffusion.unet, schedule=diffusion.schedule, clip=clip_model, text_encoder=diffusion.text_encoder,
                     resolution=diffusion.resolution)
     desc = {
@@ -207,5 +211,6 @@ def load_models(model: str, clip: str, *, need_diffusion: bool, need_clip: bool,
         "tiny_status": None if tiny is None else tiny.manifest.get("status"),
         "evaluator_spec": "none" if tiny is None else str(tiny.path),
         "score_clip": score_path,
+        "dtype": dtype,
     }
     return Models(priors=priors, tiny=tiny, description=desc, score_clip=score_clip)

@@ -53,6 +53,7 @@ from ._priors import PromptEmbeddings, embed_prompts
 FORMAT = 1
 DEFAULT_PROMPTS = ("a giraffe", "a horse", "a pig")
 STAGE_NAMES = {1: "Stage I", 2: "Stage II"}
+DTYPES = ("float32", "float16", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,13 +72,16 @@ class Job:
       seed: prompt i of stage n uses ``fold_in(fold_in(PRNGKey(seed), n), i)``. up: the mesh file's up axis.
       stage1_steps, stage2_steps: Adam steps. views: cameras per step (both stages). resolution: render size.
       guidance_scale, t_range, reference_ratio, sharing_bias: the SDS stages' CFG scale, timestep fractions
-        (lo, hi), reference noise ratio and log-bias on the reference's keys.
+        (lo, hi), reference noise ratio and log-bias on the reference's keys. sharing_locality: σ of the spatial
+        prior on the reference's keys (``models.Sharing.locality``), in image widths.
       stage1_lr: Stage I's learning rate. stage2_lr, regularizer_weight, rotation_weight: Stage II's learning
         rate and regulariser weights.
       devices: shard the prompts over this many devices, or ``"all"``; None = one device.
       checkpoint_every: write OUT/checkpoints every N steps (and at each stage's end).
       picture_size, turntable_frames: pixels per view of renders.png/turntable.gif, and the GIF's frames.
       score_views, evaluator_views: views of the CLIP score and of the tiny evaluator in metrics.json (0 skips).
+      dtype: the parameters' dtype for real snapshots, ``"float32"``, ``"float16"`` or ``"bfloat16"`` (the tiny
+        priors run in float32).
     """
 
     mesh: str | os.PathLike | None = None
@@ -95,6 +99,7 @@ class Job:
     t_range: tuple[float, float] | None = None
     reference_ratio: float | None = None
     sharing_bias: float | None = None
+    sharing_locality: float | None = None
     stage1_lr: float | None = None
     stage2_lr: float | None = None
     regularizer_weight: float | None = None
@@ -105,6 +110,7 @@ class Job:
     turntable_frames: int = 16
     score_views: int = _metrics.CLIP_SCORE_VIEWS
     evaluator_views: int = _metrics.EVALUATOR_VIEWS
+    dtype: str = "float32"
 
     def __post_init__(self):
         object.__setattr__(self, "prompts", tuple(self.prompts))
@@ -146,6 +152,7 @@ RECOMMENDED_SETTINGS = (
     ("t_range", "t_range", (1, 2), "t_range", "diffusion"),
     ("reference_ratio", "reference_ratio", (1, 2), "reference_ratio", "diffusion"),
     ("sharing_bias", "sharing_log_bias", (1, 2), "sharing.log_bias", "diffusion"),
+    ("sharing_locality", "sharing_locality", (1, 2), "sharing.locality", "diffusion"),
     ("stage1_lr", "stage1_learning_rate", (1,), "learning_rate", "always"),
     ("stage2_lr", "stage2_learning_rate", (2,), "learning_rate", "always"),
     ("regularizer_weight", "regularizer_weight", (2,), "regularizer_weight", "regularizer"),
@@ -171,10 +178,13 @@ def _stage_field(stage, field: str) -> Any:
     return stage
 
 
-def _stage_value(field: str, value: Any, stage) -> tuple[str, Any]:
-    """(the stage's field to replace, its value) for a row's ``field`` (``sharing.log_bias`` replaces ``sharing``)."""
-    if field == "sharing.log_bias":
-        return "sharing", dataclasses.replace(stage.sharing, log_bias=float(value))
+def _stage_value(field: str, value: Any, stage, changes: dict[str, Any]) -> tuple[str, Any]:
+    """(the stage's field to replace, its value) for a row's ``field``; ``sharing.*`` rows replace ``sharing``,
+    each on top of the rows before it (``changes``)."""
+    if field.startswith("sharing."):
+        name = field.partition(".")[2]
+        value = None if value is None else float(value)
+        return "sharing", dataclasses.replace(changes.get("sharing", stage.sharing), **{name: value})
     if field == "t_range":
         return field, tuple(float(x) for x in value)
     return field, value
@@ -207,7 +217,7 @@ def resolve_config(job: Job, recommended: dict[str, Any]) -> tuple[RunConfig, di
                 origin[name], value = "recommended", recommended[key]
             else:
                 origin[name], value = "preset", _stage_field(st, field)
-            target, value = _stage_value(field, value, st)
+            target, value = _stage_value(field, value, st, changes)
             changes[target] = value
         try:
             stages[n] = dataclasses.replace(st, **changes)
@@ -245,11 +255,14 @@ def check_job(job: Job) -> None:
               ("stage2_lr", "--stage2-lr", positive, "a positive number"),
               ("regularizer_weight", "--regularizer-weight", non_negative, "a non-negative number"),
               ("rotation_weight", "--rotation-weight", non_negative, "a non-negative number"),
-              ("sharing_bias", "--sharing-bias", lambda x: True, "a finite number"))
+              ("sharing_bias", "--sharing-bias", lambda x: True, "a finite number"),
+              ("sharing_locality", "--sharing-locality", positive, "a positive number"))
     for attr, flag, ok, what in checks:
         v = getattr(job, attr)
         if v is not None and not _finite(v, ok):
             raise JobError(f"{flag} {v}: give {what}")
+    if job.dtype not in DTYPES:
+        raise JobError(f"--dtype {job.dtype!r}: choose one of {', '.join(DTYPES)}")
     if job.reference_ratio is not None and not 0.0 <= job.reference_ratio <= 1.0:
         raise JobError(f"--reference-ratio {job.reference_ratio}: give a number in [0, 1]")
     if job.t_range is not None and not (len(job.t_range) == 2 and 0.0 <= job.t_range[0] <= job.t_range[1] <= 1.0):
@@ -389,6 +402,25 @@ def _check_memory(config: RunConfig, priors, emb: PromptEmbeddings, n_faces: int
         raise JobError(message)
 
 
+def _check_model_memory(job: Job, need_diffusion: bool, need_clip: bool) -> None:
+    """JobError, before any weight is read, when the models' parameters alone (computed from their config files)
+    exceed the memory available; a folder whose configs cannot be read is left to the loaders' own errors."""
+    from ._memory import available_memory, format_bytes as gib
+    from ._plan import abstract_priors
+
+    budget = available_memory()
+    if budget is None:
+        return
+    try:
+        _, sizes, _ = abstract_priors(job.model, job.clip, dtype=job.dtype, need_diffusion=need_diffusion, need_clip=need_clip)
+    except JobError:
+        return
+    if sum(sizes.values()) > budget:
+        raise JobError(f"the models' {job.dtype} parameters need {gib(sum(sizes.values()))} ("
+                       + ", ".join(f"{k} {gib(v)}" for k, v in sizes.items()) + f"), more than the {gib(budget)} "
+                       "available: try --dtype float16, or plan the run first with --plan")
+
+
 def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bool, log, command, systems, stop_after,
              t_start: float, written: dict[str, Any], force: bool = False) -> JobResult:
     """The job in a claimed OUT; ``written["run_doc"]`` is set once OUT/config.json says "running"."""
@@ -407,8 +439,13 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
         need_clip and job.clip == "tiny" and (job.model == "tiny" or bundle_root(job.model) is None))
     if uses_shipped and not (bundle_root("tiny") / tiny_priors.MANIFEST).is_file():
         load_tiny_spec("tiny", what="--model" if job.model == "tiny" else "--clip")  # raises the loader's message, early
+    if job.dtype != "float32" and tiny_used:
+        raise JobError(f"--dtype {job.dtype}: applies to real snapshots; the tiny priors run in float32")
     mesh, mesh_desc = load_source(job.mesh, job.up)
-    models = load_models(job.model, job.clip, need_diffusion=need_diffusion, need_clip=need_clip, score=job.score_views > 0)
+    if not force:
+        _check_model_memory(job, need_diffusion, need_clip)
+    models = load_models(job.model, job.clip, need_diffusion=need_diffusion, need_clip=need_clip, score=job.score_views > 0,
+                         dtype=job.dtype)
     recommended = dict(models.tiny.recommended) if models.tiny is not None else {}
     config, origin, unused = resolve_config(job, recommended)
     check_prompt_lengths(prompts, models.priors, config=config, score_clip=models.score_clip)
@@ -427,7 +464,8 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
         "prompts": list(prompts),
         "seed": job.seed,
         "mesh": {k: v for k, v in mesh_desc.items() if k in ("path", "sha256", "default", "up")},
-        "models": {k: models.description[k] for k in ("diffusion", "clip")},
+        "models": {k: models.description[k] for k in ("diffusion", "clip")}
+        | ({"dtype": job.dtype} if job.dtype != "float32" else {}),  # float32 runs keep their earlier fingerprint
         "run_config": dataclasses.asdict(config),
     }
     fingerprint = hashlib.sha256(json.dumps(jsonable(settings_doc), sort_keys=True).encode()).hexdigest()

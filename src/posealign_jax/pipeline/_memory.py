@@ -102,13 +102,18 @@ def stage_memory(config: StageConfig, priors: Priors, *, stage: int, n_faces: in
     return MemoryEstimate(stage=stage, render_bytes=int(render), model_bytes=model)
 
 
+def format_bytes(b: float) -> str:
+    """Bytes in GiB (MiB below 1 GiB), one decimal."""
+    return f"{b / 2**30:.1f} GiB" if b >= 2**30 else f"{b / 2**20:.1f} MiB"
+
+
 def check_memory(estimates, budget: int | None) -> str | None:
     """None when every estimate fits ``budget``; else the message that refuses the run, with what to change."""
     if budget is None:
         return None
     for e in estimates:
         if e.total > budget:
-            gib = lambda b: f"{b / 2**30:.1f} GiB"  # noqa: E731
+            gib = format_bytes
             return (f"Stage {e.stage}'s step needs at least {gib(e.total)} (renderer {gib(e.render_bytes)}, model "
                     f"{gib(e.model_bytes)}), more than the {gib(budget)} available: lower --resolution, --views or the "
                     "number of prompts, or shard the prompts with --devices")

@@ -206,7 +206,7 @@ def plan_job(job, *, accelerator: str = "h100-sxm", dtype: str = "float32", log=
     mesh, desc = load_source(job.mesh, job.up)
     t0 = time.perf_counter()
     system = poisson_system(np.asarray(mesh.vertices, np.float64), mesh.faces)
-    factor = _factor_bytes(system)
+    factor, build_s = _factor_bytes(system), time.perf_counter() - t0
     n_devices = _device_count(job.devices)
     prompts = len(job.prompts)
     per_device = -(-prompts // n_devices)
@@ -230,7 +230,7 @@ def plan_job(job, *, accelerator: str = "h100-sxm", dtype: str = "float32", log=
         "prompts": prompts, "devices": n_devices, "prompts_per_device": per_device,
         "models": {"diffusion": job.model if need_diffusion else None, "clip": job.clip if need_clip else None},
         "parameter_bytes": sizes,
-        "poisson": {"vertices": mesh.n_vertices, "factor_bytes": factor, "build_s": round(time.perf_counter() - t0, 2)},
+        "poisson": {"vertices": mesh.n_vertices, "factor_bytes": factor, "build_s": round(build_s, 2)},
         "stages": stages,
         "peak_bytes": {"loading": load_peak, "run": peak},
         "usable_bytes": usable,
