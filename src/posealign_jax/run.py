@@ -5,6 +5,8 @@ Examples::
     python -m posealign_jax.run                 # the embedded default job (below), tiny priors, CPU
     python -m posealign_jax.run --mesh cow.obj --prompt "a giraffe" --prompt "a pig" \\
         --model IF-I-XL-v1.0/ --clip clip-vit-base-patch32/ --out runs/cow
+    python -m posealign_jax.run --plan --model if-i-xl --clip clip-vit-b32 --dtype float16 \
+        --accelerator rtx-6000-ada --mesh cow.obj --out runs/cow_plan   # memory and time, no weights read
 
 The embedded default job: a **sitting teddy bear** of the tiny world (the first held-out individual,
 ``world.HELD_OUT.seed_start``, about 2,500 faces) deformed toward "a giraffe", "a horse" and "a pig" with the tiny

@@ -17,7 +17,7 @@ Public names, grouped:
   ``delta_vertices``, ``laplacian_mass_scale``, ``LAPLACIAN_REFERENCE_VERTICES``, ``HISTORY_COLUMNS``, ``PROMPT_AXIS``,
   ``initialize_distributed``; one jitted step as the loop
   runs it (benchmarks time it): ``setup_stage``, ``plan_stage_raster``, ``StageShared``, ``stage_step``.
-- Planning (``_plan.py``): ``plan_job``, ``format_plan``, ``write_plan``, ``PLAN_FILE``, ``ACCELERATORS``, ``Accelerator``, ``EFFICIENCY``,
+- Planning (``_plan.py``): ``plan_job``, ``format_plan``, ``write_plan``, ``check_plan_target``, ``PLAN_FILE``, ``ACCELERATORS``, ``Accelerator``, ``EFFICIENCY``,
   ``REFERENCE_MODELS``; ``lower_step`` (a stage's step lowered, not run: abstract models welcome), ``step_inputs``.
 - Pictures of a run (``_outputs.py``): ``grid_views``, ``loss_plot``, ``picture_radius``, ``picture_settings``,
   ``render_grid``, ``turntable_gif``.
