@@ -45,9 +45,11 @@ def test_plan_of_if_i_xl_reads_no_weight_and_says_what_to_change_when_it_does_no
     assert plan["parameter_bytes"]["text_encoder"] == 4 * T5_XXL_PARAMETERS
     assert "stage1" not in plan["stages"]
     s2 = plan["stages"]["stage2"]
-    # the step holds the U-Net's parameters as arguments; one view at 64² with CFG and the reference branch
-    assert s2["memory"]["arguments"] >= 4 * IF_I_XL_PARAMETERS
-    assert s2["memory"]["peak"] == s2["memory"]["arguments"] + s2["memory"]["temporaries"] + s2["memory"]["outputs"] - s2["memory"]["aliased"]
+    # the step reads the U-Net's parameters (arguments); the peak counts every resident model (U-Net, CLIP), the state
+    m = s2["memory"]
+    assert m["arguments"] >= 4 * IF_I_XL_PARAMETERS and m["models_resident"] == 4 * IF_I_XL_PARAMETERS + plan["parameter_bytes"]["clip"]
+    assert m["peak"] == m["models_resident"] + m["step_state"] + m["temporaries"] + m["outputs"] - m["aliased"]
+    assert 0 < m["step_state"] < 1e8
     # 4 U-Net passes of one 64² image (CFG × target/reference): each at least 2 FLOPs per parameter-use of the convs
     assert 1e12 < s2["flops_per_step"] < 1e14
     card = pipeline.ACCELERATORS["l4"]
@@ -93,7 +95,7 @@ def test_the_roofline_and_the_cards_table():
     from posealign_jax.pipeline._plan import _roofline
 
     stage = {"flops_per_step": 4e12, "bytes_per_step": 1e9, "steps": 10}
-    t = _roofline(stage, pipeline.ACCELERATORS["h100-sxm"], "float16", 1, 1)
+    t = _roofline(stage, pipeline.ACCELERATORS["h100-sxm"], "float16")
     assert t["bound"] == "compute" and t["step_s"] == pytest.approx(4e12 / (989e12 * pipeline.EFFICIENCY))
-    t = _roofline({**stage, "flops_per_step": 1e6}, pipeline.ACCELERATORS["h100-sxm"], "float16", 1, 1)
+    t = _roofline({**stage, "flops_per_step": 1e6}, pipeline.ACCELERATORS["h100-sxm"], "float16")
     assert t["bound"] == "memory" and t["stage_s"] == pytest.approx(10 * 1e9 / (3350e9 * pipeline.EFFICIENCY))

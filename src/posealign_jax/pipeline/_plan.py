@@ -6,10 +6,10 @@ Nothing reads a weight file. The U-Net, T5 and CLIP are built abstractly from th
 :func:`~posealign_jax.pipeline.run_stage` would compile it (``_stage.lower_step``: the same renderer buffers, Poisson
 system, batch and sharing), and XLA compiles it for this machine's backend without running it. From that compile:
 
-- **memory**: XLA's buffer assignment (``memory_analysis``): arguments (the models' parameters, the step's state),
-  temporaries and outputs. A stage's peak is their sum less the aliased bytes, plus the models resident at the time
-  that the step does not take (nothing, once the T5 encoder is freed after the prompts are embedded: ``run_job``
-  does that). Loading holds every model at once, which is the run's other peak;
+- **memory**: XLA's buffer assignment (``memory_analysis``): arguments (the parameters the step reads, its
+  state), temporaries and outputs. A stage's peak is every model resident while it runs (the U-Net and CLIP; the
+  T5 encoder is freed once the prompts are embedded, as ``run_job`` does), plus the step's state, temporaries and
+  outputs, less the aliased bytes. Loading holds every model at once, which is the run's other peak;
 - **FLOPs and bytes accessed** per step (``cost_analysis``);
 - **time**: a roofline, ``max(FLOPs / (peak FLOP/s · e), bytes / (bandwidth · e))`` per step with the efficiency
   ``e`` = :data:`EFFICIENCY`, times the stage's steps. Half precision uses the card's dense tensor-core rate, float32
@@ -37,7 +37,7 @@ from ..models import CLIPConfig, T5Config, abstract_clip, abstract_t5, abstract_
 from ._config import RunConfig, StageConfig
 from ._inputs import JobError, load_source, needs
 from ._priors import Priors, PromptEmbeddings
-from ._stage import lower_step
+from ._stage import _step, step_inputs
 
 __all__ = ["ACCELERATORS", "Accelerator", "EFFICIENCY", "PLAN_FILE", "REFERENCE_MODELS", "check_plan_target", "format_plan", "plan_job", "write_plan"]
 
@@ -45,7 +45,6 @@ __all__ = ["ACCELERATORS", "Accelerator", "EFFICIENCY", "PLAN_FILE", "REFERENCE_
 EFFICIENCY = 0.4
 #: Bytes the runtime keeps for itself on an accelerator (CUDA context, cuDNN/cuBLAS workspaces), not usable by XLA.
 RUNTIME_RESERVE = 2 * 2**30
-_PLAN_DTYPES = ("float32", "float16", "bfloat16")
 PLAN_FILE = "plan.json"
 _TOOL = "posealign_jax.run --plan"
 
@@ -155,10 +154,12 @@ def _embeddings(n: int, text_shape, clip_width: int | None) -> PromptEmbeddings:
     return PromptEmbeddings(texts, cond=z, reference=z, uncond=z, clip_text=c, clip_base=c)
 
 
-def _stage_plan(n: int, st: StageConfig, mesh, system, priors: Priors, emb: PromptEmbeddings, log) -> dict[str, Any]:
+def _stage_plan(n: int, st: StageConfig, mesh, system, priors: Priors, emb: PromptEmbeddings, resident: int,
+                log) -> dict[str, Any]:
     t0 = time.perf_counter()
-    lowered = lower_step(mesh, priors, emb, config=st, system=system)
-    compiled = lowered.compile()
+    (state, local, shared), static = step_inputs(mesh, priors, emb, config=st, system=system)
+    compiled = _step.lower(state, local, shared, **static).compile()
+    step_state = _nbytes((state, local, dataclasses.replace(shared, priors=None)))
     m = compiled.memory_analysis()
     cost = compiled.cost_analysis()
     cost = (cost[0] if cost else {}) if isinstance(cost, (list, tuple)) else (cost or {})
@@ -166,32 +167,36 @@ def _stage_plan(n: int, st: StageConfig, mesh, system, priors: Priors, emb: Prom
     log(f"Stage {n}: step compiled for planning in {time.perf_counter() - t0:.0f} s")
     return {"steps": st.steps, "views": st.views, "guidance": st.guidance,
             "memory": {"arguments": args, "temporaries": temp, "outputs": out, "aliased": alias,
-                       "peak": args + temp + out - alias},
+                       "models_resident": resident, "step_state": step_state,
+                       "peak": resident + step_state + temp + out - alias},
             "flops_per_step": float(cost.get("flops", 0.0)), "bytes_per_step": float(cost.get("bytes accessed", 0.0)),
             "compile_s": round(time.perf_counter() - t0, 1)}
 
 
-def _roofline(stage: dict[str, Any], card: Accelerator, dtype: str, per_device_prompts: int, prompts: int) -> dict[str, float]:
+def _roofline(stage: dict[str, Any], card: Accelerator, dtype: str) -> dict[str, float]:
+    """Seconds a step and the stage take on ``card``: the larger of the compute and the memory-traffic times."""
     compute = stage["flops_per_step"] / (card.flops(dtype) * EFFICIENCY)
     memory = stage["bytes_per_step"] / (card.bandwidth_gbs * 1e9 * EFFICIENCY)
     step = max(compute, memory)
     return {"step_s": step, "bound": "compute" if compute >= memory else "memory", "stage_s": step * stage["steps"]}
 
 
-def plan_job(job, *, accelerator: str = "h100-sxm", dtype: str = "float32", log=lambda line: None) -> dict[str, Any]:
+def plan_job(job, *, accelerator: str = "h100-sxm", dtype: str | None = None, log=lambda line: None) -> dict[str, Any]:
     """The plan of ``job`` (a :class:`~posealign_jax.pipeline.Job`) on ``accelerator`` (a key of
-    :data:`ACCELERATORS`), as a JSON-ready dict; ``fits`` and ``suggestions`` say whether and how it can run.
+    :data:`ACCELERATORS`) with parameters in ``dtype`` (None: ``job.dtype``), as a JSON-ready dict; ``fits`` and
+    ``suggestions`` say whether and how it can run.
 
     Raises:
       JobError: an unknown accelerator or dtype, a missing or unreadable config file, a bad mesh or setting.
     """
-    from ._job import check_job, resolve_config
+    from ._job import DTYPES, check_job, resolve_config
     from ._config import preset
 
     if accelerator not in ACCELERATORS:
         raise JobError(f"--accelerator {accelerator!r}: choose one of {', '.join(ACCELERATORS)}")
-    if dtype not in _PLAN_DTYPES:
-        raise JobError(f"--dtype {dtype!r}: choose one of {', '.join(_PLAN_DTYPES)}")
+    dtype = job.dtype if dtype is None else dtype
+    if dtype not in DTYPES:
+        raise JobError(f"--dtype {dtype!r}: choose one of {', '.join(DTYPES)}")
     check_job(job)
     card = ACCELERATORS[accelerator]
     base = preset(job.preset)
@@ -212,15 +217,16 @@ def plan_job(job, *, accelerator: str = "h100-sxm", dtype: str = "float32", log=
     per_device = -(-prompts // n_devices)
     clip_width = None if priors.clip is None else int(priors.clip.config.projection_dim)
     emb = _embeddings(per_device, text_shape, clip_width)
+    resident = sizes.get("unet", 0) + sizes.get("clip", 0)  # T5 freed after embedding
     stages = {}
     for n, st in ((1, config.stage1), (2, config.stage2)):
         if st is not None and st.steps > 0:
-            stages[f"stage{n}"] = _stage_plan(n, st, mesh, system, priors, emb, log)
+            stages[f"stage{n}"] = _stage_plan(n, st, mesh, system, priors, emb, resident, log)
     usable = int(card.memory_gb * 1e9) - RUNTIME_RESERVE
     load_peak = sum(sizes.values())  # every model held at once while loading and embedding the prompts
     peak = max([load_peak] + [s["memory"]["peak"] for s in stages.values()])
     for s in stages.values():
-        s["time"] = _roofline(s, card, dtype, per_device, prompts)
+        s["time"] = _roofline(s, card, dtype)
     total_s = sum(s["time"]["stage_s"] for s in stages.values())
     plan = {
         "tool": _TOOL,
