@@ -367,3 +367,34 @@ def test_real_snapshots_load_and_run_in_half_precision(world, snapshots, tmp_pat
         pl.run_job(pl.Job(dtype="float16"), tmp_path / "tiny16")
     with pytest.raises(pl.JobError, match="--dtype 'float8'"):
         pl.run_job(pl.Job(dtype="float8"), tmp_path / "bad")
+
+
+def test_a_real_snapshot_job_whose_planned_step_cannot_fit_is_refused_unless_forced(snapshots, tmp_path, monkeypatch):
+    """With real snapshots ``run_job`` plans each step (every resident model, XLA's temporaries) before it writes
+    anything, and refuses one that does not fit; ``force=True`` runs it."""
+    import shutil
+
+    from posealign_jax.pipeline import _memory, _plan
+    from posealign_jax.priors import world as tiny_world
+
+    root, clip_dir = snapshots
+    model = tmp_path / "if_long"  # the same snapshot, reading prompts with the preset's suffix (", a 3d rendering")
+    shutil.copytree(root, model)
+    (model / "tokenizer" / "tokenizer_config.json").write_text(json.dumps({"model_max_length": 24, "extra_ids": 0}))
+    mesh = save_mesh(tmp_path / "pig.obj", tiny_world.make_creature("pig", "standing", seed=900000, target_faces=500))
+    job = pl.Job(mesh=mesh, prompts=("a cow",), model=str(model), clip=str(clip_dir), stage1_steps=1, stage2_steps=1,
+                 views=1, picture_size=32, turntable_frames=1, score_views=0, evaluator_views=0)
+    planned = []
+    real_stage_plan = _plan._stage_plan
+    monkeypatch.setattr(_plan, "_stage_plan", lambda *a, **k: planned.append(real_stage_plan(*a, **k)) or planned[-1])
+    from posealign_jax.pipeline import _job
+
+    monkeypatch.setattr(_memory, "available_memory", lambda: 2**20)  # 1 MiB: the models fit, a step does not
+    monkeypatch.setattr(_job, "_check_memory", lambda *a, **k: None)  # (the lower bounds: tested in test_run_cli)
+    with pytest.raises(pl.JobError, match=r"Stage I's step is planned at .* more than the 1.0 MiB available"):
+        pl.run_job(job, tmp_path / "refused")
+    assert not (tmp_path / "refused" / "config.json").exists() and len(planned) == 1
+    peak = planned[0]["memory"]
+    assert peak["peak"] > 2**20 and peak["models_resident"] > 0 and peak["temporaries"] > 0
+    result = pl.run_job(job, tmp_path / "forced", force=True)
+    assert result.status == "done" and np.isfinite(result.vertices).all() and len(planned) == 1  # no plan when forced

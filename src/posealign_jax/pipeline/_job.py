@@ -421,6 +421,30 @@ def _check_model_memory(job: Job, need_diffusion: bool, need_clip: bool) -> None
                        "available: try --dtype float16, or plan the run first with --plan")
 
 
+def _check_step_plans(config: RunConfig, priors, emb: PromptEmbeddings, mesh, system, devices, log) -> None:
+    """JobError when a stage's planned peak (``_plan.py``: every resident model, the step's state, XLA's temporaries
+    and outputs for one device's prompts) exceeds the memory available. Costs one extra compile per stage (XLA's
+    jit does not reuse an ahead-of-time compile), which is why only runs with real snapshots do it."""
+    import jax
+
+    from ._memory import available_memory, format_bytes
+    from ._plan import _nbytes, _stage_plan
+
+    budget = available_memory()
+    if budget is None:
+        return
+    n_devices = jax.device_count() if devices == "all" else (devices or 1)
+    per_device = emb.take(list(range(-(-emb.n_prompts // n_devices))))
+    resident = sum(_nbytes(m.params) for m in (priors.unet, priors.clip) if m is not None)
+    for n, st in ((1, config.stage1), (2, config.stage2)):
+        if st is None or st.steps == 0:
+            continue
+        peak = _stage_plan(n, st, mesh, system, priors, per_device, resident, log)["memory"]["peak"]
+        if peak > budget:
+            raise JobError(f"{STAGE_NAMES[n]}'s step is planned at {format_bytes(peak)}, more than the "
+                           f"{format_bytes(budget)} available: see --plan for what to change, or pass --force")
+
+
 def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bool, log, command, systems, stop_after,
              t_start: float, written: dict[str, Any], force: bool = False) -> JobResult:
     """The job in a claimed OUT; ``written["run_doc"]`` is set once OUT/config.json says "running"."""
@@ -457,6 +481,12 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
     models = dataclasses.replace(models, priors=dataclasses.replace(models.priors, text_encoder=None))
     if not force:
         _check_memory(config, models.priors, emb, mesh.n_faces, len(prompts), devices)
+        real_used = (need_diffusion and bundle_root(job.model) is None) or (
+            need_clip and job.clip != "tiny" and bundle_root(job.clip) is None)
+        if real_used:  # real snapshots: the whole plan of each step, as --plan computes it
+            if systems is None:
+                systems = {}  # this job's own: the run below reuses the factorisation
+            _check_step_plans(config, models.priors, emb, mesh, _poisson_system(mesh, systems), devices, log)
     slugs = prompt_slugs(prompts)
     settings_doc = {
         "format": FORMAT,
