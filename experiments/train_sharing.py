@@ -36,7 +36,7 @@ from flax import serialization
 
 from posealign_jax import priors as ppriors
 from posealign_jax import render
-from posealign_jax.models import Reference, with_attention_positions
+from posealign_jax.models import Reference, Sharing, with_attention_positions
 
 import probe_bundle  # noqa: E402  (this folder)
 import sharing_sampling as ss  # noqa: E402
@@ -93,6 +93,14 @@ def main(argv=None) -> int:
     p.add_argument("--positions", action="store_true",
                    help="switch on the U-Net's attention position terms (zero at the start) and train them too")
     p.add_argument("--pos-lr", type=float, default=1e-3, help="learning rate of the attention position terms")
+    p.add_argument("--locality", type=float, default=None,
+                   help="Sharing.locality (sigma, in image widths) in the reference branch, in training and in the sharing rows")
+    p.add_argument("--weighting", choices=("eps", "x0"), default="eps",
+                   help="per-sample loss weight: 'eps' the plain ε-MSE; 'x0' max(1, min(1/SNR, --x0-clip)), which puts the "
+                        "loss at high noise, where the layout is decided and a reference's layout helps")
+    p.add_argument("--x0-clip", type=float, default=10.0)
+    p.add_argument("--eval-species", nargs="+", default=["pig", "horse", "giraffe"])
+    p.add_argument("--eval-bias", nargs="+", default=["none", "0", "2"])
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--eval-n", type=int, default=16)
     p.add_argument("--resume", action="store_true")
@@ -155,16 +163,23 @@ def main(argv=None) -> int:
         xr_t = jnp.sqrt(a_r) * xr + jnp.sqrt(1 - a_r) * eps
         net = dataclasses.replace(unet, params=params)
         # use_ref is static: a lax.cond between the two branches made the step 15-30x slower on XLA:CPU
-        ref = Reference(x=xr_t, t=t_ref.astype(jnp.float32), text_states=txt) if use_ref else None
-        out = net(x_t, t.astype(jnp.float32), txt, reference=ref)
+        if use_ref:
+            ref = Reference(x=xr_t, t=t_ref.astype(jnp.float32), text_states=txt)
+            out = net(x_t, t.astype(jnp.float32), txt, reference=ref, sharing=Sharing(locality=a.locality))
+        else:
+            out = net(x_t, t.astype(jnp.float32), txt)
         per = jnp.mean((out[..., :3] - eps) ** 2, axis=(1, 2, 3))
+        if a.weighting == "x0":
+            w = jnp.clip((1 - abar[t]) / abar[t], 1.0, a.x0_clip)
+        else:
+            w = jnp.ones_like(per)
         high = t >= T // 2
-        # the mean over the batch, and the mean of the high-noise half (where a reference's layout helps most)
-        return per.mean(), jnp.sum(per * high) / jnp.maximum(high.sum(), 1)
+        # the weighted loss; the batch's plain ε-MSE and that of its high-noise half (logged)
+        return jnp.mean(w * per), (per.mean(), jnp.sum(per * high) / jnp.maximum(high.sum(), 1))
 
     @partial(jax.jit, static_argnames=("use_ref",))
     def step_fn(st, x, xr, txt, key, use_ref):
-        (loss, high), g = jax.value_and_grad(loss_fn, has_aux=True)(st["params"], x, xr, txt, key, use_ref)
+        (_, (loss, high)), g = jax.value_and_grad(loss_fn, has_aux=True)(st["params"], x, xr, txt, key, use_ref)
         upd, opt_state = opt.update(g, st["opt"], st["params"])
         params = optax.apply_updates(st["params"], upd)
         ema = jax.tree_util.tree_map(lambda e, q: a.ema * e + (1 - a.ema) * q, st["ema"], params)
@@ -198,12 +213,12 @@ def main(argv=None) -> int:
                        "--note", f"train_sharing.py {' '.join(argv or [])} (EMA {a.ema}), step {int(state['step'])}"])
     if a.eval_n:
         tuned = dataclasses.replace(unet, params=state["ema"])
-        rows = ss_rows(tuned, schedule, t5, evaluator, res, a.eval_n)
+        rows = ss_rows(tuned, schedule, t5, evaluator, res, a.eval_n, tuple(a.eval_species), tuple(a.eval_bias), a.locality)
         (a.out / "sharing.json").write_text(json.dumps({"args": {k: str(v) for k, v in vars(a).items()}, "rows": rows}, indent=1))
     return 0
 
 
-def ss_rows(net, schedule, t5, evaluator, res, n, species=("pig", "horse", "giraffe"), biases=("none", "0", "2")):
+def ss_rows(net, schedule, t5, evaluator, res, n, species=("pig", "horse", "giraffe"), biases=("none", "0", "2"), locality=None):
     """The sharing-while-sampling rows (sitting dachshund reference, DDPM 100 steps, CFG 7.5)."""
     from posealign_jax.priors import classify, prompt_for
 
@@ -211,7 +226,7 @@ def ss_rows(net, schedule, t5, evaluator, res, n, species=("pig", "horse", "gira
     noise = jax.random.normal(jax.random.PRNGKey(0), x_ref0.shape)
     ids, mask = t5.tokenize([prompt_for(s) for s in species] + [""])
     st = jnp.asarray(t5.encode(ids, mask))
-    sample = ss.make_sampler(net, schedule, steps=100, ratio=0.5)
+    sample = ss.make_sampler(net, schedule, steps=100, ratio=0.5, locality=locality)
     pose_i = evaluator.config.poses.index("sitting")
     rows = []
     for si, sp in enumerate(species):
@@ -219,7 +234,7 @@ def ss_rows(net, schedule, t5, evaluator, res, n, species=("pig", "horse", "gira
             use = b != "none"
             xs = sample(noise, x_ref0, st[si], st[-1], jnp.float32(7.5), jnp.float32(float(b) if use else 0.0), use, jax.random.PRNGKey(7))
             ls, lp = classify(evaluator, (np.asarray(xs) + 1) / 2)
-            row = {"species": sp, "sharing_bias": b,
+            row = {"species": sp, "sharing_bias": b, "locality": locality,
                    "species_accuracy": float(np.mean(ls.argmax(-1) == evaluator.config.species.index(sp))),
                    "pose_is_source": float(np.mean(lp.argmax(-1) == pose_i)),
                    "poses": {q: float(np.mean(lp.argmax(-1) == j)) for j, q in enumerate(evaluator.config.poses)}}
