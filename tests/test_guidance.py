@@ -177,6 +177,33 @@ def test_v_prediction_output_is_converted_to_epsilon(setup):
     np.testing.assert_allclose(np.asarray(out_v.eps_hat), np.sqrt(abar) * np.asarray(out_e.eps_hat) + np.sqrt(1 - abar) * x_t, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("with_reference", [False, True])
+def test_blended_sds_is_the_weighted_sum_of_the_components_conditional_predictions(setup, with_reference):
+    schedule, x, x0, cond, uncond, base = setup
+    rng = np.random.default_rng(7)
+    conds = np.stack([cond, rng.normal(size=cond.shape).astype(np.float32), rng.normal(size=cond.shape).astype(np.float32)])
+    w = np.array([0.5, 0.2, 0.3], np.float32)
+    fake, s, key = FakeEps(jnp.float32(0.4)), 7.5, jax.random.PRNGKey(3)
+    ref = SDSReference(x0=x0, cond=conds, uncond=uncond) if with_reference else None
+    out = jax.jit(lambda x: sds(fake, schedule, x, key=key, cond=conds, uncond=uncond, cond_weights=w, guidance_scale=s,
+                                reference=ref))(x)
+    # the fake's ε is affine in its text, so the weighted sum of predictions is the prediction of the weighted text
+    one_ref = None if ref is None else SDSReference(x0=x0, cond=np.tensordot(w, conds, 1), uncond=uncond)
+    expected = _fake_expected(0.4, x, out, schedule, np.tensordot(w, conds, 1), uncond, s, one_ref)
+    np.testing.assert_allclose(np.asarray(out.grad), expected, rtol=1e-5, atol=1e-5)
+    # a blend with one component of weight 1 (the rest 0) is that prompt's SDS, with the same timesteps and noise
+    one = jax.jit(lambda x: sds(fake, schedule, x, key=key, cond=conds, uncond=uncond,
+                                cond_weights=jnp.array([0.0, 1.0, 0.0]), guidance_scale=s, reference=ref))(x)
+    ref1 = None if ref is None else SDSReference(x0=x0, cond=conds[1], uncond=uncond)
+    plain = jax.jit(lambda x: sds(fake, schedule, x, key=key, cond=conds[1], uncond=uncond, guidance_scale=s, reference=ref1))(x)
+    np.testing.assert_allclose(np.asarray(one.grad), np.asarray(plain.grad), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(one.t), np.asarray(plain.t))
+    with pytest.raises(ValueError, match="cond_weights"):
+        sds(fake, schedule, x, key=key, cond=conds, uncond=uncond)
+    with pytest.raises(ValueError, match="cond_weights"):
+        sds(fake, schedule, x, key=key, cond=conds, uncond=uncond, cond_weights=w[:2])
+
+
 # --- the same checks with the real (tiny, random) IF U-Net ---------------------------------------------------------
 
 TINY_UNET = {
@@ -264,3 +291,17 @@ def test_clip_loss_is_one_minus_cosine_and_directional_term():
         clip_loss(clip, img, text, directional_weight=1.0)
     with pytest.raises(ValueError, match=r"\(N, H, W, 3\)"):
         clip_loss(clip, img[0], text)
+
+
+def test_clip_loss_of_a_blend_is_the_weighted_sum_of_the_components_losses():
+    clip = clip_from_config(TINY_CLIP, key=jax.random.PRNGKey(0))
+    rng = np.random.default_rng(2)
+    img, src = (rng.uniform(0, 1, (3, 16, 16, 3)).astype(np.float32) for _ in range(2))
+    texts, base = rng.normal(size=(2, 8)).astype(np.float32), rng.normal(size=8).astype(np.float32)
+    w = np.array([0.7, 0.3], np.float32)
+    for dw, extra in ((0.0, {}), (0.5, {"source_images01": src, "base_text": base})):
+        got = float(clip_loss_jit(clip, img, texts, text_weights=w, directional_weight=dw, **extra))
+        each = [float(clip_loss_jit(clip, img, t, directional_weight=dw, **extra)) for t in texts]
+        np.testing.assert_allclose(got, 0.7 * each[0] + 0.3 * each[1], rtol=1e-5)
+    with pytest.raises(ValueError, match="text_weights"):
+        clip_loss(clip, img, texts)

@@ -117,9 +117,9 @@ def corners(path):
     return v[f]
 
 
-def args_for(bundle, mesh, out, *extra):
+def args_for(bundle, mesh, out, *extra, prompts=PROMPTS):
     return ["--mesh", str(mesh), "--out", str(out), "--model", str(bundle), "--clip", "tiny",
-            *[a for p in PROMPTS for a in ("--prompt", p)], "--picture-size", "32", "--turntable-frames", "4",
+            *[a for p in prompts for a in ("--prompt", p)], "--picture-size", "32", "--turntable-frames", "4",
             "--score-views", "4", "--evaluator-views", "2", "--checkpoint-every", "1", "--quiet", *extra]
 
 
@@ -426,11 +426,18 @@ def test_a_run_that_ends_early_is_marked_and_overwrite_accepts_it(files, monkeyp
     assert json.loads((out / "config.json").read_text())["status"] == "done"
 
 
-@pytest.mark.slow
-def test_two_stage_job_outputs_resume_and_non_finite(files, capsys):
-    """Both stages (recommended 2 + 2 steps): outputs, a resume stopped inside each stage, a NaN in Stage II only."""
+@pytest.fixture(scope="module")
+def full_run(files):
+    """Both stages, the bundle's recommended 2 + 2 steps, the two PROMPTS."""
     full = files["root"] / "full"
     assert main(args_for(files["bundle"], files["mesh"], full)) == 0
+    return full
+
+
+@pytest.mark.slow
+def test_two_stage_job_outputs_resume_and_non_finite(files, full_run, capsys):
+    """Both stages (recommended 2 + 2 steps): outputs, a resume stopped inside each stage, a NaN in Stage II only."""
+    full = full_run
     check_outputs(full, files, steps=(2, 2))
     assert (full / "checkpoints" / "stage2.npz").is_file()
     assert np.abs(corners(full / "a_pig" / "mesh.obj") - corners(full / "a_pig" / "stage1.obj")).max() > 0
@@ -445,6 +452,32 @@ def test_two_stage_job_outputs_resume_and_non_finite(files, capsys):
     assert json.loads((out / "a_giraffe" / "metrics.json").read_text())["steps_run"] == {"stage1": 2, "stage2": 2}
     # the pig's last good mesh is its Stage I result
     np.testing.assert_allclose(corners(out / "a_pig" / "mesh.obj"), corners(out / "a_pig" / "stage1.obj"), atol=1e-7)
+
+
+def _check_blend_run(files, plain_run, name, *extra):
+    """Blends in one vmap: "1 a giraffe + 0 a horse" is "a giraffe" (CLIP loss and noise prediction weighted 1 and 0),
+    in the slot and with the keys the plain run gave it; metrics name the blend."""
+    out = files["root"] / name
+    blends = ["1 a giraffe + 0 a horse", "0 a horse + 1 a pig"]
+    assert main(args_for(files["bundle"], files["mesh"], out, *extra, prompts=blends)) == 0
+    full_run = plain_run
+    cfg = json.loads((out / "config.json").read_text())
+    assert cfg["status"] == "done" and cfg["settings"]["prompts"] == blends
+    for plain, blend in zip(("a_giraffe", "a_pig"), [run.slugify(b) for b in blends]):
+        np.testing.assert_allclose(corners(out / blend / "mesh.obj"), corners(full_run / plain / "mesh.obj"), rtol=1e-4, atol=1e-5)
+        m = json.loads((out / blend / "metrics.json").read_text())
+        assert m["species"] is None and set(m["blend"]) == {"a horse", "a giraffe" if plain == "a_giraffe" else "a pig"}
+        assert sum(m["species_probabilities"].values()) == pytest.approx(1.0, abs=1e-5)
+        assert json.loads((full_run / plain / "metrics.json").read_text())["clip_score"] == pytest.approx(m["clip_score"], abs=1e-4)
+
+
+def test_a_blend_with_all_its_weight_on_one_prompt_runs_that_prompt_in_stage1(files, stage1_run):
+    _check_blend_run(files, stage1_run, "blend1", *STAGE1_ONLY)
+
+
+@pytest.mark.slow
+def test_a_blend_with_all_its_weight_on_one_prompt_runs_that_prompt_in_both_stages(files, full_run):
+    _check_blend_run(files, full_run, "blend2")
 
 
 @pytest.fixture
@@ -462,7 +495,14 @@ def _bad_cases(files, tmp_path):
     shutil.copytree(files["bundle"], corrupt)
     (corrupt / "unet" / "config.json").write_text("{}")
     (tmp_path / "empty").mkdir()
+    n_file = sum(line.startswith("v ") for line in files["mesh"].read_text().splitlines())  # --region's vertex count
+    for name, weights in (("short", np.ones(3)), ("above", np.full(n_file, 1.5)), ("nan", np.r_[np.ones(n_file - 1), np.nan])):
+        np.save(tmp_path / f"{name}.npy", weights)
+    (tmp_path / "garbage.npy").write_text("not an array")
+    (tmp_path / "far.txt").write_text(f"0, 1, {n_file}")
+    (tmp_path / "none.txt").write_text("\n")
     mesh, bundle = str(files["mesh"]), str(files["bundle"])
+    region = lambda name: ["--mesh", mesh, "--model", bundle, "--region", str(tmp_path / name)]  # noqa: E731
     return {
         "missing mesh": (["--mesh", str(tmp_path / "nope.obj"), "--model", bundle], "file not found"),
         "unreadable mesh": (["--mesh", str(garbage), "--model", bundle], "garbage.obj"),
@@ -481,13 +521,29 @@ def _bad_cases(files, tmp_path):
         "zero learning rate": (["--mesh", mesh, "--model", bundle, "--stage2-lr", "0"], "--stage2-lr"),
         "negative Stage I learning rate": (["--mesh", mesh, "--model", bundle, "--stage1-lr", "-1"], "--stage1-lr"),
         "negative regulariser weight": (["--mesh", mesh, "--model", bundle, "--regularizer-weight", "-1"], "--regularizer-weight"),
+        "negative blend weight": (["--mesh", mesh, "--model", bundle, "--prompt", "-0.5 a giraffe + 1.5 a pig"], "negative"),
+        "NaN blend weight": (["--mesh", mesh, "--model", bundle, "--prompt", "nan a giraffe + 1 a pig"], "not a finite number"),
+        "blend part without text": (["--mesh", mesh, "--model", bundle, "--prompt", "0.5 + 0.5 a pig"], "no text"),
+        "blend of an unknown species": (["--mesh", mesh, "--model", bundle, "--prompt", "0.5 a zebra + 0.5 a pig"], "teddy bear"),
+        "missing region file": (region("nope.txt"), "no such file"),
+        "unreadable region file": (region("garbage.npy"), "not a readable .npy file"),
+        "region of the wrong length": (region("short.npy"), f"has shape (3,); {mesh} has {n_file} vertices"),
+        "region weight above 1": (region("above.npy"), "weights must lie in [0, 1]"),
+        "non-finite region weight": (region("nan.npy"), "is not finite"),
+        "region index out of range": (region("far.txt"), f"vertex {n_file} is out of range"),
+        "empty region": (region("none.txt"), "the region is empty"),
+        "region rings without a region": (["--mesh", mesh, "--model", bundle, "--region-rings", "3"], "applies with --region"),
     }
 
 
 @pytest.mark.parametrize("case", ["missing mesh", "unreadable mesh", "empty prompt", "unknown species", "weights folder without weights",
                                   "corrupted bundle", "bad CLIP folder", "tiny priors absent", "too many devices", "zero views",
                                   "preset without Stage I", "unknown preset", "reversed t range", "reference ratio above 1",
-                                  "zero learning rate", "negative regulariser weight"])
+                                  "zero learning rate", "negative regulariser weight", "negative blend weight", "NaN blend weight",
+                                  "blend part without text", "blend of an unknown species", "missing region file",
+                                  "unreadable region file", "region of the wrong length", "region weight above 1",
+                                  "non-finite region weight", "region index out of range", "empty region",
+                                  "region rings without a region"])
 def test_bad_input_is_one_line_and_exit_2(case, files, tmp_path, capsys, no_shipped_tiny):
     argv, expected = _bad_cases(files, tmp_path)[case]
     out = tmp_path / "out"

@@ -212,20 +212,42 @@ def clip_text_embeddings(clip, prompts: Sequence[str]) -> np.ndarray:
     return np.asarray(clip_text_features(clip, list(prompts)))
 
 
+def prompt_text_embeddings(clip, prompts: Sequence[str]) -> np.ndarray:
+    """(P, D) each prompt's CLIP score target: its unit text embedding, or for a blend the weighted sum of its
+    components' (so that the score is the weighted mean of the components' scores)."""
+    from .pipeline import parse_prompt
+
+    blends = [parse_prompt(p) for p in prompts]
+    flat = [t for b in blends for t in b.texts]
+    emb, out, i = clip_text_embeddings(clip, flat), [], 0
+    for b in blends:
+        out.append(np.tensordot(np.asarray(b.weights), emb[i : i + len(b.texts)], axes=1))
+        i += len(b.texts)
+    return np.stack(out)
+
+
 def evaluator_metrics(evaluator, source_images: Float[np.ndarray, "N r r 3"], images: Float[np.ndarray, "N r r 3"], *,
-                      species: str) -> dict[str, Any]:
-    """The evaluator's species accuracy (``species``) and pose-kept rate over N views of a deformed mesh, against the
-    source's pose voted over the same views (renders in [0, 1] at the evaluator's resolution, same cameras)."""
+                      species: str | None) -> dict[str, Any]:
+    """The evaluator's species accuracy (``species``; None for a prompt naming several, such as a blend) and pose-kept
+    rate over N views of a deformed mesh, against the source's pose voted over the same views (renders in [0, 1] at the
+    evaluator's resolution, same cameras); ``species_probabilities``: its mean probability of each species."""
     from .priors import classify, vote
 
     c = evaluator.config
     ls0, lp0 = classify(evaluator, source_images)
     ls1, lp1 = classify(evaluator, images)
     src_pose = int(vote(lp0))
+    probs = np.exp(ls1 - ls1.max(-1, keepdims=True))
+    probs = (probs / probs.sum(-1, keepdims=True)).mean(0)
+
+    def accuracy(ls):
+        return None if species is None else float(np.mean(ls.argmax(-1) == c.species.index(species)))
+
     return {
         "species": species,
-        "species_accuracy": float(np.mean(ls1.argmax(-1) == c.species.index(species))),
-        "source_species_accuracy": float(np.mean(ls0.argmax(-1) == c.species.index(species))),
+        "species_accuracy": accuracy(ls1),
+        "source_species_accuracy": accuracy(ls0),
+        "species_probabilities": {sp: float(q) for sp, q in zip(c.species, probs)},
         "voted_species": c.species[int(vote(ls1))],
         "source_pose": c.poses[src_pose],
         "pose_kept": float(np.mean(lp1.argmax(-1) == src_pose)),
@@ -283,20 +305,25 @@ def compute_metrics(
               for name, (cams, lights, size) in jobs.items()}
     if "clip" in images:
         feats = [clip_image_embeddings(clip, im) for im in images["clip"]]
-        text = clip_text_embeddings(clip, prompts) if text_features is None else np.asarray(text_features)
+        text = prompt_text_embeddings(clip, prompts) if text_features is None else np.asarray(text_features)
         for r, f, t in zip(results, feats[1:], text):
             r["clip_score"] = float(np.mean(f @ t))
             r["clip_score_source"] = float(np.mean(feats[0] @ t))
             r["clip_views"] = clip_views
     if "evaluator" in images:
         src, outs = images["evaluator"][0], images["evaluator"][1:]
+        from .pipeline import parse_prompt
+
         for r, p, im in zip(results, prompts, outs):
+            texts = parse_prompt(p).texts
             try:
-                species = world.parse_species(p)
+                species = world.parse_species(texts[0]) if len(texts) == 1 else None  # a blend names several
             except ValueError:
                 r["species"] = None  # the prompt names no (or several) tiny-world species
                 continue
             r.update(evaluator_metrics(evaluator, src, im, species=species))
+            if len(texts) > 1:
+                r["blend"] = dict(zip(texts, parse_prompt(p).weights))
     refs: dict[tuple[str, str], float] = {}
     for r in results:
         sp, pose = r.get("species"), r.get("source_pose")

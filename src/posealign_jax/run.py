@@ -29,7 +29,7 @@ from pathlib import Path
 from . import cli
 from .metrics import format_table
 from .pipeline import ACCELERATORS, REFERENCE_MODELS, check_plan_target, format_plan, plan_job, write_plan
-from .pipeline import DEFAULT_PROMPTS, PRESETS, Job, JobError, prompt_slugs, run_job, slugify  # noqa: F401 (slugs: the folder names)
+from .pipeline import DEFAULT_PROMPTS, PRESETS, Job, JobError, ReportWarning, prompt_slugs, run_job, slugify  # noqa: F401 (slugs: the folder names)
 from .priors import TrialPriorsWarning
 
 PROG, TOOL = "run", "posealign_jax.run"
@@ -100,6 +100,13 @@ def _parser() -> argparse.ArgumentParser:
         help="weight of Stage II's rotation regulariser, W * mean |skew(J)|^2 over faces: it resists parts turning away "
         f"from the source's orientation and leaves stretch free (default: {_PAPER} 0 = off)")
     add("--seed", type=int, default=0, help="run seed: prompt i of stage n uses fold_in(fold_in(PRNGKey(seed), n), i) (default: 0)")
+    add("--region", type=Path, default=None, metavar="FILE",
+        help="deform only this region of the mesh: a .npy of one weight in [0, 1] per vertex of the --mesh file, or a "
+        "text file of 0-based vertex indices (whitespace or comma separated), in the file's own vertex order (as "
+        "drag's --handle); vertices outside it keep their source positions exactly (default: the whole mesh)")
+    add("--region-rings", type=int, default=None, metavar="N",
+        help="--region: vertex rings over which the deformation fades out towards the region's border; 0 = a hard "
+        "border (default: 2)")
     add("--up", default=None, metavar="AXIS", help="the --mesh file's up axis (x, y, z, -x, -y, -z), re-oriented to +y (default: y)")
     add("--devices", default=None, metavar="N|all", help="shard the prompts over N devices, or all (default: one device)")
     add("--checkpoint-every", type=int, default=25, metavar="N",
@@ -132,7 +139,7 @@ def _parser() -> argparse.ArgumentParser:
 JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "resolution",
              "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "sharing_locality", "stage1_lr", "stage2_lr",
              "regularizer_weight", "rotation_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
-             "evaluator_views", "dtype")
+             "evaluator_views", "dtype", "region", "region_rings")
 
 
 def job_from_args(args: argparse.Namespace) -> Job:
@@ -156,7 +163,7 @@ def main(argv: list[str] | None = None, *, systems: dict | None = None) -> int:
         if args.model in REFERENCE_MODELS or args.clip in REFERENCE_MODELS:
             raise cli.UsageError(f"--model/--clip {args.model if args.model in REFERENCE_MODELS else args.clip}: a shipped "
                                  "configuration for --plan only; to run, give the snapshot's folder")
-        with cli.print_warnings(PROG, TrialPriorsWarning):
+        with cli.print_warnings(PROG, TrialPriorsWarning, ReportWarning):
             result = run_job(job_from_args(args), args.out, resume=args.resume, overwrite=args.overwrite,
                              progress=not args.quiet, log=lambda line: print(line, file=sys.stderr), command=command,
                              systems=systems, stop_after=args.stop_after, force=args.force)
@@ -178,7 +185,7 @@ def main(argv: list[str] | None = None, *, systems: dict | None = None) -> int:
 def _plan(args, command) -> int:
     """``--plan``: print the plan and write OUT/plan.json (an existing plan.json is replaced, nothing else)."""
     check_plan_target(args.out)
-    with cli.print_warnings(PROG, TrialPriorsWarning):
+    with cli.print_warnings(PROG, TrialPriorsWarning, ReportWarning):
         plan = plan_job(job_from_args(args), accelerator=args.accelerator, dtype=args.dtype,
                         log=lambda line: None if args.quiet else print(line, file=sys.stderr))
     plan["command"] = command

@@ -8,10 +8,12 @@ Public names, grouped:
 - Meshes (``_mesh.py``): ``Mesh``, ``MeshSource``, ``MeshError``, ``load_mesh``, ``mesh_from_arrays``, ``save_mesh``.
 - Operators (``_operators.py``): ``cotangent_laplacian``, ``cotangent_weights``, ``face_areas``, ``face_normals``,
   ``gradient_operator``.
-- Poisson system and solves (``_poisson.py``): ``PoissonSystem``, ``poisson_system``, ``solve_poisson``,
-  ``vertices_from_laplacian``, ``vertices_from_jacobians``, ``laplacian_coordinates``, ``face_jacobians``,
+- Poisson system and solves (``_poisson.py``): ``PoissonSystem``, ``poisson_system`` (optionally with fixed,
+  Dirichlet vertices), ``solve_poisson``, ``poisson_change``, ``vertices_from_laplacian``, ``vertices_from_jacobians``, ``laplacian_coordinates``, ``face_jacobians``,
   ``jacobian_rhs``, ``BACKENDS``; the host solver and how it is called (benchmarks and probes time them):
   ``HostCholesky``, ``host_call``, ``host_columns``, ``host_columns_pure_callback``, ``FAST_HOST_CALL``.
+- Localized deformation (``_region.py``): ``Region``, ``RegionError``, ``region_mask``, ``region_change``,
+  ``load_region``, ``REGION_RINGS``.
 - Quality metrics (``_quality.py``): ``angle_defect``, ``aspect_ratio``, ``gaussian_curvature_similarity``,
   ``mean_aspect_ratio``, ``self_intersecting_faces``, ``self_intersection_ratio``; the self-intersection test's
   broad and narrow phases ``candidate_pairs``, ``integer_shift``, ``triangles_meet``.
@@ -27,12 +29,14 @@ from ._poisson import (
     host_call,
     jacobian_rhs,
     laplacian_coordinates,
+    poisson_change,
     poisson_system,
     solve_poisson,
     vertices_from_jacobians,
     vertices_from_laplacian,
 )
 from ._poisson import _HostCholesky as HostCholesky
+from ._region import REGION_RINGS, Region, RegionError, load_region, region_change, region_mask
 from ._quality import (
     angle_defect,
     aspect_ratio,
@@ -52,8 +56,10 @@ __all__ = [
     "cotangent_laplacian", "cotangent_weights", "face_areas", "face_normals", "gradient_operator",
     # Poisson system and solves
     "BACKENDS", "PoissonSystem", "face_jacobians", "jacobian_rhs", "laplacian_coordinates", "poisson_system",
-    "solve_poisson", "vertices_from_jacobians", "vertices_from_laplacian",
+    "poisson_change", "solve_poisson", "vertices_from_jacobians", "vertices_from_laplacian",
     "FAST_HOST_CALL", "HostCholesky", "host_call", "host_columns", "host_columns_pure_callback",
+    # localized deformation
+    "REGION_RINGS", "Region", "RegionError", "load_region", "region_change", "region_mask",
     # quality metrics
     "angle_defect", "aspect_ratio", "gaussian_curvature_similarity", "mean_aspect_ratio", "self_intersecting_faces",
     "self_intersection_ratio", "candidate_pairs", "integer_shift", "triangles_meet",

@@ -12,7 +12,19 @@ index of each component), factorised once. Then, inside ``jit``/``vmap``/``grad`
 The solution operator is ``φ = P K P b + μ``: ``P`` removes each component's mean (projecting ``b``
 onto the range of ``L``, which makes the pinned solve the exact least-squares solution), ``K`` is
 the pinned solve (zero at the pinned vertices) and ``μ`` puts back each component's **source**
-vertex mean. ``P K P`` is symmetric, so the backward pass is the same solve applied to the
+vertex mean.
+
+**Fixed vertices** (``poisson_system(V0, F, fixed=...)``, localized deformation: ``geometry.region_mask``): a
+Dirichlet-constrained solve. The fixed vertices C stay at their source positions and the free ones F solve the free
+rows, ``L_FF φ_F = b_F − L_FC V0_C`` (Stage I: the rows of ``L φ = δ`` of the free vertices; Stage II:
+``b = Gᵀ M J``). The fixed vertices anchor the translation, so a component with a fixed vertex is **not**
+re-centred (``L_FF`` is positive definite there: a principal block of ``L`` whose kernel, the constants, has no
+free-only member). A component with no fixed vertex keeps the behaviour above (one pinned vertex, re-centred on its
+source mean). The same factorisation serves both: the pinned set is the fixed vertices plus one vertex of each
+component without any (``K`` = ``L_FF⁻¹`` on the free rows, zero on the fixed ones; factorised as ``L_FF ⊕ I``),
+and ``P`` removes the means of the components without fixed vertices only. ``P K P`` is still symmetric.
+:func:`poisson_change` is the linear part ``P K P b`` (zero at fixed vertices), which the stages use. With no
+vertex fixed (a region covering the whole mesh) the system is the unconstrained one, bit for bit. ``P K P`` is symmetric, so the backward pass is the same solve applied to the
 cotangent. ``K`` is a ``jax.custom_vjp`` whose forward and backward are one float64 host call each
 (``_host_call.host_columns``: XLA's host callback, with ``jax.pure_callback``'s semantics and
 ``vmap_method="broadcast_all"`` — a ``vmap`` over prompts is one multi-right-hand-side solve — without its
@@ -80,8 +92,9 @@ class _HostCholesky:
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["L", "G", "faces", "grad_basis", "areas", "components", "component_means", "pinned", "dense_factor", "jacobi"],
-    meta_fields=["backend", "host_solver", "n_components"],
+    data_fields=["L", "G", "faces", "grad_basis", "areas", "components", "component_means", "pinned", "dense_factor", "jacobi",
+                 "fixed", "fixed_positions", "recentred"],
+    meta_fields=["backend", "host_solver", "n_components", "n_recentred"],
 )
 @dataclasses.dataclass(frozen=True)
 class PoissonSystem:
@@ -99,8 +112,11 @@ class PoissonSystem:
       pinned: (V,) bool, one pinned vertex per component.
       dense_factor: (V, V) lower Cholesky factor of the pinned L (``"dense"`` backend) or None.
       jacobi: (V,) diagonal of the pinned L (``"cg"`` backend) or None.
+      fixed: (V,) bool Dirichlet vertices kept at their source positions, or None (none fixed: the unconstrained
+        system). fixed_positions: (V, 3) source positions at fixed vertices, zero elsewhere, or None.
+      recentred: (C,) bool components with no fixed vertex (pinned and re-centred), or None (all of them).
       backend: the resolved backend name. host_solver: the host factor (``"cholespy"``) or None.
-      n_components: number of connected components C.
+      n_components: number of connected components C. n_recentred: how many are re-centred.
     """
 
     L: sparse.BCOO
@@ -113,9 +129,13 @@ class PoissonSystem:
     pinned: Array
     dense_factor: Float[Array, "V V"] | None
     jacobi: Float[Array, "V"] | None
+    fixed: Array | None
+    fixed_positions: Float[Array, "V 3"] | None
+    recentred: Array | None
     backend: str
     host_solver: _HostCholesky | None
     n_components: int
+    n_recentred: int
 
     @property
     def n_vertices(self) -> int:
@@ -137,16 +157,21 @@ def _resolve_backend(backend: str, n_vertices: int) -> str:
 
 
 def poisson_system(
-    V: Float[np.ndarray, "V 3"], F: Int[np.ndarray, "F 3"], *, backend: str = "auto"
+    V: Float[np.ndarray, "V 3"], F: Int[np.ndarray, "F 3"], *, backend: str = "auto", fixed: np.ndarray | None = None
 ) -> PoissonSystem:
     """Build and factorise the pinned Poisson system of the source mesh ``(V, F)`` (host side, once).
 
     Args:
       V: (V, 3) source vertices; F: (F, 3) faces. Every vertex must belong to a face.
       backend: ``"auto"``, ``"cholespy"``, ``"dense"`` or ``"cg"`` (see the module docstring).
+      fixed: (V,) bool vertices held at their positions in ``V`` (a Dirichlet-constrained solve, module docstring),
+        e.g. ``region.fixed`` of :func:`~posealign_jax.geometry.region_mask`; None = none.
 
     Returns:
       A :class:`PoissonSystem` to pass to the solve functions (inside or outside ``jit``).
+
+    Raises:
+      ValueError: bad shapes, non-finite or unreferenced vertices, zero-area faces, or every vertex fixed.
     """
     V = np.asarray(V, np.float64)
     F = np.asarray(F, np.int64)
@@ -164,6 +189,12 @@ def poisson_system(
     if not referenced.all():
         raise ValueError(f"{int((~referenced).sum())} vertices belong to no face (e.g. vertex {int(np.argmin(referenced))}); load meshes with load_mesh")
     resolved = _resolve_backend(backend, n)
+    if fixed is not None:
+        fixed = np.asarray(fixed)
+        if fixed.shape != (n,) or fixed.dtype != np.bool_:
+            raise ValueError(f"fixed must be a ({n},) bool array, got {fixed.dtype} {fixed.shape}")
+        if fixed.all():
+            raise ValueError(f"every one of the {n} vertices is fixed: nothing can move")
 
     # Host side, float64, with libigl (no compilation): the same operators as the JAX functions in
     # _operators.py (their equality is tested), as scipy matrices with unique indices.
@@ -184,12 +215,15 @@ def poisson_system(
 
     n_comp, labels = connected_components(L_csr, directed=False)
     pin_idx = np.unique(labels, return_index=True)[1]  # lowest vertex index of each component
-    pinned = np.zeros(n, bool)
-    pinned[pin_idx] = True
+    # components without a fixed vertex: pinned at that vertex and re-centred; the others are anchored by the fixed
+    recentred = np.ones(n_comp, bool) if fixed is None else np.bincount(labels[fixed], minlength=n_comp) == 0
+    pinned = np.zeros(n, bool) if fixed is None else fixed.copy()
+    pinned[pin_idx[recentred]] = True
     counts = np.bincount(labels, minlength=n_comp)
     means = np.stack([np.bincount(labels, weights=V[:, d], minlength=n_comp) for d in range(3)], axis=1) / counts[:, None]
 
-    # Pinned matrix: pinned rows/columns replaced by the identity (so x_pinned = b_pinned = 0).
+    # Pinned matrix: pinned rows/columns replaced by the identity (so x_pinned = b_pinned = 0); with fixed vertices
+    # this is L_FF ⊕ I, the free block of the Dirichlet problem.
     keep = sp.diags((~pinned).astype(np.float64))
     L_pinned = (keep @ L_csr @ keep + sp.diags(pinned.astype(np.float64))).tocsr()
     L_pinned.eliminate_zeros()
@@ -215,9 +249,13 @@ def poisson_system(
         pinned=jnp.asarray(pinned),
         dense_factor=dense_factor,
         jacobi=jacobi,
+        fixed=None if fixed is None else jnp.asarray(fixed),
+        fixed_positions=None if fixed is None else jnp.asarray(np.where(fixed[:, None], V, 0.0)),
+        recentred=None if fixed is None else jnp.asarray(recentred),
         backend=resolved,
         host_solver=host_solver,
         n_components=int(n_comp),
+        n_recentred=int(recentred.sum()),
     )
 
 
@@ -318,21 +356,53 @@ def _conjugate_gradients(system: PoissonSystem, b: Float[Array, "V k"]) -> Float
 
 
 def _remove_component_means(system: PoissonSystem, x: Float[Array, "V k"]) -> Float[Array, "V k"]:
-    """P x: subtract each connected component's mean (projection onto the range of L)."""
+    """P x: subtract the mean of each re-centred connected component (projection onto the range of L there)."""
+    if system.n_recentred == 0:  # every component is anchored by fixed vertices
+        return x
     if system.n_components == 1:  # the common case: a fused reduction, no segment sum or gather
         return x - jnp.mean(x, axis=0, keepdims=True)
     sums = jax.ops.segment_sum(x, system.components, num_segments=system.n_components)
     counts = jax.ops.segment_sum(jnp.ones(x.shape[:1], x.dtype), system.components, num_segments=system.n_components)
-    return x - (sums / counts[:, None])[system.components]
+    means = sums / counts[:, None]
+    if system.n_recentred < system.n_components:
+        means = jnp.where(system.recentred[:, None], means, 0.0)
+    return x - means[system.components]
+
+
+def _recentring_offset(system: PoissonSystem, dtype) -> Float[Array, "V 3"]:
+    """(V, 3) or (1, 3) what the solve adds back: the source mean of each re-centred component (and 0 elsewhere)."""
+    means = system.component_means.astype(dtype)
+    if system.n_components == 1:
+        return means  # re-centred (one component, n_recentred == 1) or unused (n_recentred == 0)
+    if system.n_recentred < system.n_components:
+        means = jnp.where(system.recentred[:, None], means, 0.0)
+    return means[system.components]
+
+
+def poisson_change(system: PoissonSystem, b: Float[Array, "V k"]) -> Float[Array, "V k"]:
+    """(V, k) the linear part ``P K P b`` of the solve: the vertex change a right-hand-side change ``b`` makes.
+
+    Zero at fixed vertices; mean zero on each re-centred component. Symmetric in ``b`` (its VJP is itself).
+    ``solve_poisson(system, b) = poisson_change(system, b − L x_C) + x_C + μ`` with ``x_C`` the fixed positions.
+    """
+    return _remove_component_means(system, _pinned_solve(system, _remove_component_means(system, b)))
 
 
 def solve_poisson(system: PoissonSystem, b: Float[Array, "V 3"]) -> Float[Array, "V 3"]:
-    """(V, 3) least-squares solution of ``L φ = b``, each component re-centred on its source mean."""
-    b = _remove_component_means(system, b)
-    phi = _remove_component_means(system, _pinned_solve(system, b))
-    if system.n_components == 1:
-        return phi + system.component_means.astype(phi.dtype)
-    return phi + system.component_means.astype(phi.dtype)[system.components]
+    """(V, 3) solution of ``L φ = b``: least squares, each component re-centred on its source mean; with fixed
+    vertices, those at their source positions and the free rows solved (``L_FF φ_F = b_F − L_FC V0_C``), components
+    without a fixed vertex as before."""
+    if system.fixed is None:
+        b = _remove_component_means(system, b)
+        phi = _remove_component_means(system, _pinned_solve(system, b))
+        if system.n_components == 1:
+            return phi + system.component_means.astype(phi.dtype)
+        return phi + system.component_means.astype(phi.dtype)[system.components]
+    x_fixed = system.fixed_positions.astype(b.dtype)
+    phi = poisson_change(system, b - system.L.astype(b.dtype) @ x_fixed)
+    if system.n_recentred == 0:
+        return phi + x_fixed
+    return phi + x_fixed + _recentring_offset(system, phi.dtype)
 
 
 # --- Stage I and Stage II parameterisations ------------------------------------------------------

@@ -12,6 +12,9 @@ The U-Net sees only stopped values (its parameters and inputs are wrapped in ``s
 flows through it, and the backward pass never touches it. IF's U-Net predicts ``2C`` channels (ε and its
 variance interpolation); the first ``C`` are ε. A ``v_prediction`` model's output is converted to ε.
 
+**Blended SDS** (MeshUp's blended score distillation): with K prompts ``cond_k`` and weights ``w_k`` (summing to 1),
+``ε_c = Σ_k w_k ε(x_t, cond_k)``, one U-Net pass per prompt and one shared unconditional pass.
+
 **Pose-aligned SDS** (paper Eq. 8): the source mesh rendered from the same cameras, ``x0``, is noised with the
 *same* ε to the reference timestep ``t_ref = ⌊ratio · t⌋`` (ratio ½):
 
@@ -43,13 +46,14 @@ class SDSReference:
 
     Attributes:
       x0: (N, H, W, C) the source rendered from the same cameras, in the model's pixel range.
-      cond: (L, D) text states the conditional half's reference is run with (the prompt, or a base prompt).
+      cond: (L, D) text states the conditional half's reference is run with (the prompt, or a base prompt); (K, L, D)
+        for a blend, one per prompt of ``sds``'s ``cond``.
       uncond: (L, D) text states of the unconditional half's reference (the negative / empty prompt).
       ratio: reference timestep ``t_ref = ⌊ratio · t⌋``; ½ in the paper, 1 for the "reference at t" ablation.
     """
 
     x0: Float[Array, "N H W C"]
-    cond: Float[Array, "L D"]
+    cond: Float[Array, "L D"] | Float[Array, "K L D"]
     uncond: Float[Array, "L D"]
     ratio: float = 0.5
 
@@ -97,8 +101,9 @@ def sds(
     x: Float[Array, "N H W C"],
     *,
     key: Array,
-    cond: Float[Array, "L D"],
+    cond: Float[Array, "L D"] | Float[Array, "K L D"],
     uncond: Float[Array, "L D"],
+    cond_weights: Float[Array, "K"] | None = None,
     guidance_scale: float = 100.0,
     t_range: tuple[float, float] = (0.02, 0.98),
     reference: SDSReference | None = None,
@@ -111,7 +116,8 @@ def sds(
         :class:`~posealign_jax.models.UNet` or any pytree callable with that signature.
       schedule: the model's :class:`NoiseSchedule`.
       x: (N, H, W, C) renders in the model's pixel range. key: PRNG key (timesteps and noise).
-      cond, uncond: (L, D) text states of the prompt and of the unconditional (empty/negative) prompt.
+      cond, uncond: (L, D) text states of the prompt and of the unconditional (empty/negative) prompt; for a blend,
+        ``cond`` is (K, L, D) and ``cond_weights`` (K,) its weights (summing to 1; zeros allowed).
       guidance_scale: CFG scale s. t_range: fractions of T bounding the timesteps.
       reference: the pose-aligned branch, or None for plain SDS. sharing: the U-Net's sharing options.
 
@@ -120,8 +126,14 @@ def sds(
     """
     if x.ndim != 4:
         raise ValueError(f"sds: x must be (N, H, W, C), got {x.shape}")
-    if cond.ndim != 2 or cond.shape != uncond.shape:
-        raise ValueError(f"sds: cond and uncond must be (L, D) of one shape, got {cond.shape} and {uncond.shape}")
+    blended = cond.ndim == 3
+    if uncond.ndim != 2 or cond.shape[-2:] != uncond.shape or cond.ndim not in (2, 3):
+        raise ValueError(f"sds: cond must be (L, D) or (K, L, D) and uncond (L, D) of the same (L, D), got {cond.shape} and {uncond.shape}")
+    if blended != (cond_weights is not None) or (blended and cond_weights.shape != cond.shape[:1]):
+        raise ValueError(f"sds: a (K, L, D) cond needs cond_weights of shape (K,), a (L, D) one none; got cond {cond.shape}, "
+                         f"cond_weights {None if cond_weights is None else cond_weights.shape}")
+    conds = cond if blended else cond[None]
+    K = conds.shape[0]
     N = x.shape[0]
     k_t, k_eps = jax.random.split(key)
     t = sample_timesteps(k_t, N, num_train_timesteps=schedule.num_train_timesteps, t_range=t_range)
@@ -131,29 +143,41 @@ def sds(
     sg = jax.lax.stop_gradient
     x_t = sg(jnp.sqrt(abar)[:, None, None, None] * x + jnp.sqrt(1.0 - abar)[:, None, None, None] * noise)
     frozen = sg(unet)
-    texts = jnp.concatenate([jnp.broadcast_to(cond, (N, *cond.shape)), jnp.broadcast_to(uncond, (N, *uncond.shape))])
-    t2 = jnp.concatenate([t, t]).astype(jnp.float32)
+    L, D = uncond.shape
+
+    def per_view(states):  # (K + 1, L, D) -> ((K + 1) N, L, D): the batch is prompt-major, N views each
+        return jnp.broadcast_to(states[:, None], (K + 1, N, L, D)).reshape((K + 1) * N, L, D)
+
+    texts = per_view(jnp.concatenate([conds, uncond[None]]))
+    xs = jnp.concatenate([x_t] * (K + 1))
+    t2 = jnp.concatenate([t] * (K + 1)).astype(jnp.float32)
     if reference is None:
         t_ref = t
-        out = frozen(jnp.concatenate([x_t, x_t]), t2, sg(texts))
+        out = frozen(xs, t2, sg(texts))
     else:
         if reference.x0.shape != x.shape:
             raise ValueError(f"sds: reference.x0 {reference.x0.shape} must match x {x.shape}")
-        if reference.cond.shape != cond.shape or reference.uncond.shape != cond.shape:
-            raise ValueError(f"sds: reference text states must be {cond.shape}, got {reference.cond.shape}, {reference.uncond.shape}")
+        if reference.cond.shape != cond.shape or reference.uncond.shape != uncond.shape:
+            raise ValueError(f"sds: reference text states must be {cond.shape} and {uncond.shape}, got "
+                             f"{reference.cond.shape}, {reference.uncond.shape}")
         t_ref = jnp.floor(reference.ratio * t.astype(jnp.float32)).astype(jnp.int32)
         abar_ref = abar_all[t_ref][:, None, None, None]
         x0_ref = jnp.sqrt(abar_ref) * reference.x0 + jnp.sqrt(1.0 - abar_ref) * noise
-        ref_texts = jnp.concatenate(
-            [jnp.broadcast_to(reference.cond, (N, *cond.shape)), jnp.broadcast_to(reference.uncond, (N, *cond.shape))]
-        )
+        ref_conds = reference.cond if blended else reference.cond[None]
+        ref_texts = per_view(jnp.concatenate([ref_conds, reference.uncond[None]]))
         ref = Reference(
-            x=sg(jnp.concatenate([x0_ref, x0_ref])), t=jnp.concatenate([t_ref, t_ref]).astype(jnp.float32), text_states=sg(ref_texts)
+            x=sg(jnp.concatenate([x0_ref] * (K + 1))), t=jnp.concatenate([t_ref] * (K + 1)).astype(jnp.float32),
+            text_states=sg(ref_texts),
         )
-        out = frozen(jnp.concatenate([x_t, x_t]), t2, sg(texts), reference=ref, sharing=sharing)
+        out = frozen(xs, t2, sg(texts), reference=ref, sharing=sharing)
     out = sg(jnp.asarray(out, x.dtype))
-    eps = _eps_from_output(out, jnp.concatenate([x_t, x_t]), jnp.concatenate([abar, abar]), schedule.prediction_type)
-    eps_c, eps_u = eps[:N], eps[N:]
+    eps = _eps_from_output(out, xs, jnp.concatenate([abar] * (K + 1)), schedule.prediction_type)
+    eps = eps.reshape(K + 1, N, *eps.shape[1:])
+    eps_u = eps[K]
+    if blended:
+        eps_c = jnp.tensordot(sg(cond_weights).astype(eps.dtype), eps[:K], axes=1)
+    else:
+        eps_c = eps[0]
     eps_hat = eps_u + guidance_scale * (eps_c - eps_u)
     grad = (1.0 - abar)[:, None, None, None] * (eps_hat - noise)
     # ½‖x − sg(x − ∇)‖² written as ⟨sg(∇), x − sg(x)⟩ + ½‖sg(∇)‖²: the same value and, in floating point too,

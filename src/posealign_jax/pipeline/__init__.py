@@ -10,8 +10,9 @@ Public names, grouped:
   ``load_tiny_spec``, ``load_clip_spec``, ``load_source``.
 - Configurations (``_config.py``): ``RunConfig``, ``StageConfig``, ``Stage1Config``, ``Stage2Config``, ``preset``,
   ``PRESETS``, ``GUIDANCES``, ``REGULARIZERS``, ``REPRESENTATIONS``.
-- Models and prompts (``_priors.py``): ``Priors`` (``Priors.from_tiny``), ``load_priors``, ``PromptEmbeddings``,
-  ``embed_prompts``.
+- Models and prompts (``_priors.py``, ``_prompts.py``): ``Priors`` (``Priors.from_tiny``), ``load_priors``,
+  ``PromptEmbeddings``, ``embed_prompts``, ``blended_clip_text``; blended prompts ``parse_prompt``, ``Blend``,
+  ``BlendError``, ``is_blend``, ``blend_table``.
 - Stages in memory (``_run.py``, ``_stage.py``): ``run``, ``RunResult``, ``stage1``, ``stage2``, ``stage_key``,
   ``run_stage``, ``StageResult``, ``StageState``, ``initial_state``, ``load_state``, ``save_state``, ``prompt_keys``,
   ``delta_vertices``, ``laplacian_mass_scale``, ``LAPLACIAN_REFERENCE_VERTICES``, ``HISTORY_COLUMNS``, ``PROMPT_AXIS``,
@@ -20,7 +21,12 @@ Public names, grouped:
 - Planning (``_plan.py``): ``plan_job``, ``format_plan``, ``write_plan``, ``check_plan_target``, ``PLAN_FILE``, ``ACCELERATORS``, ``Accelerator``, ``EFFICIENCY``,
   ``REFERENCE_MODELS``; ``lower_step`` (a stage's step lowered, not run: abstract models welcome), ``step_inputs``.
 - Pictures of a run (``_outputs.py``): ``grid_views``, ``loss_plot``, ``picture_radius``, ``picture_settings``,
-  ``render_grid``, ``turntable_gif``.
+  ``render_grid``, ``turntable_gif``; its report page (``_report.py``): ``write_report`` (OUT/index.html, with a 3D
+  viewer), ``ReportWarning``, ``REPORT``.
+- Sweeps (``_sweep.py``): ``load_grid``, ``make_grid``, ``Grid``, ``GridMesh``, ``GridCell``, ``GridError``, ``cell_id``,
+  ``run_sweep``, ``SweepResult``, ``shard_cells``, ``parse_shard``, ``cell_state``, ``collect_sweep``, ``SweepTable``,
+  ``SWEEP_ROW_COLUMNS`` — a grid of jobs (meshes × presets × seeds × guidance scales) run cell by cell into one folder
+  and collected into one table (``python -m posealign_jax.sweep``).
 - Drag (``_drag.py``, ``_drag_picture.py``): ``drag``, ``DragConfig``, ``DragResult``, ``DragError``,
   ``drag_picture``, ``ADAM_LR``, ``ANCHOR_TOLERANCE``, ``HANDLE_TOLERANCE``.
 """
@@ -38,13 +44,17 @@ from ._config import (
 )
 from ._drag import ADAM_LR, ANCHOR_TOLERANCE, HANDLE_TOLERANCE, DragConfig, DragError, DragResult, drag
 from ._drag_picture import drag_picture
-from ._folder import CONFIG, TOOL, prompt_slugs, slugify
+from ._folder import CONFIG, REPORT, TOOL, prompt_slugs, slugify
 from ._inputs import DEFAULT_FACES, DEFAULT_POSE, DEFAULT_SPECIES, JobError, load_clip_spec, load_models, load_source, load_tiny_spec
 from ._job import DEFAULT_PROMPTS, RECOMMENDED_SETTINGS, Job, JobResult, resolve_config, run_job
 from ._outputs import grid_views, loss_plot, picture_radius, picture_settings, render_grid, turntable_gif
 from ._plan import ACCELERATORS, EFFICIENCY, PLAN_FILE, REFERENCE_MODELS, Accelerator, check_plan_target, format_plan, plan_job, write_plan
-from ._priors import Priors, PromptEmbeddings, embed_prompts, load_priors
+from ._priors import Priors, PromptEmbeddings, blended_clip_text, embed_prompts, load_priors
+from ._prompts import Blend, BlendError, blend_table, is_blend, parse_prompt
+from ._report import ReportWarning, write_report
 from ._run import RunResult, run, stage1, stage2, stage_key
+from ._sweep import ROW_COLUMNS as SWEEP_ROW_COLUMNS
+from ._sweep import Grid, GridCell, GridError, GridMesh, SweepResult, SweepTable, cell_id, cell_state, collect_sweep, load_grid, make_grid, parse_shard, run_sweep, shard_cells
 from ._stage import (
     HISTORY_COLUMNS,
     LAPLACIAN_REFERENCE_VERTICES,
@@ -75,7 +85,8 @@ __all__ = [
     "GUIDANCES", "PRESETS", "REGULARIZERS", "REPRESENTATIONS", "RunConfig", "Stage1Config", "Stage2Config",
     "StageConfig", "preset",
     # models and prompts
-    "Priors", "PromptEmbeddings", "embed_prompts", "load_priors",
+    "Priors", "PromptEmbeddings", "blended_clip_text", "embed_prompts", "load_priors",
+    "Blend", "BlendError", "blend_table", "is_blend", "parse_prompt",
     # stages in memory
     "HISTORY_COLUMNS", "LAPLACIAN_REFERENCE_VERTICES", "PROMPT_AXIS", "RunResult", "StageResult", "StageState",
     "delta_vertices", "initial_state", "initialize_distributed", "laplacian_mass_scale", "load_state", "prompt_keys",
@@ -87,6 +98,10 @@ __all__ = [
     "write_plan",
     # pictures
     "grid_views", "loss_plot", "picture_radius", "picture_settings", "render_grid", "turntable_gif",
+    "REPORT", "ReportWarning", "write_report",
+    # sweeps
+    "Grid", "GridCell", "GridError", "GridMesh", "SWEEP_ROW_COLUMNS", "SweepResult", "SweepTable", "cell_id", "cell_state",
+    "collect_sweep", "load_grid", "make_grid", "parse_shard", "run_sweep", "shard_cells",
     # drag
     "ADAM_LR", "ANCHOR_TOLERANCE", "HANDLE_TOLERANCE", "DragConfig", "DragError", "DragResult", "drag", "drag_picture",
 ]

@@ -6,6 +6,7 @@ Layout (``pipeline.run_job``)::
     OUT/source.obj                   the source as loaded (the layout every mesh.obj has)
     OUT/checkpoints/stage{1,2}.npz   optimisation states (``resume=True`` continues from them)
     OUT/<prompt slug>/               mesh.obj, stage1.obj, renders.png, turntable.gif, loss.png, metrics.json, config.json
+    OUT/index.html, OUT/_report/     the run's report page and its scripts (``_report.py``)
 
 An existing non-empty OUT is continued only by a resume of the same settings, replaced only with ``overwrite`` when
 this tool wrote it, and refused otherwise. A run holds OUT/.lock while it runs: a second run into the same OUT is
@@ -28,6 +29,8 @@ from ._inputs import JobError
 #: The marker: OUT/config.json's "tool" (the command line's module name; library runs write the same folders).
 TOOL = "posealign_jax.run"
 CONFIG, SOURCE, CHECKPOINTS = "config.json", "source.obj", "checkpoints"
+#: The report page and its folder of scripts (``_report.py``); no prompt slug starts with "_".
+REPORT, REPORT_ASSETS = "index.html", "_report"
 #: OUT/LOCK: created with O_CREAT | O_EXCL for the run's lifetime (holding "PID HOST"), so two runs never share an OUT.
 LOCK = ".lock"
 
@@ -161,7 +164,7 @@ def inspect_out(out: Path, *, overwrite: bool, resume: bool) -> tuple[str, dict[
         if previous is None:
             raise JobError(f"--overwrite: {out} was not created by {TOOL} (no {CONFIG} with its marker); refusing to "
                              "replace it: remove it yourself or choose another --out")
-        own = {CONFIG, SOURCE, CHECKPOINTS, LOCK, *(p.get("slug") for p in previous.get("prompts", []))}
+        own = {CONFIG, SOURCE, CHECKPOINTS, LOCK, REPORT, REPORT_ASSETS, *(p.get("slug") for p in previous.get("prompts", []))}
         foreign = sorted(p.name for p in out.iterdir() if p.name not in own)
         if foreign:
             raise JobError(f"--overwrite: {out} holds files {TOOL} did not write ({', '.join(foreign[:5])}); refusing to replace it")

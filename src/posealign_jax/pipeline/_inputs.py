@@ -18,6 +18,7 @@ from .. import priors as tiny_priors
 from .._io import sha256
 from ._config import RunConfig
 from ._priors import Priors, load_priors
+from ._prompts import BlendError, parse_prompt
 
 #: The embedded default source: the first held-out individual of this species and pose, meshed to about this many faces.
 DEFAULT_SPECIES, DEFAULT_POSE, DEFAULT_FACES = "teddy_bear", "sitting", 2500
@@ -88,12 +89,16 @@ def check_prompts(prompts: Sequence[str], *, tiny: bool) -> None:
     for i, p in enumerate(prompts):
         if not p.strip():
             raise JobError(f"prompt {i + 1} is empty: give a text such as 'a giraffe'")
-    if tiny:
-        for p in prompts:
-            try:
-                tiny_priors.check_prompt(p)
-            except ValueError as err:
-                raise JobError(str(err)) from None
+        try:
+            texts = parse_prompt(p).texts
+        except BlendError as err:
+            raise JobError(f"prompt {i + 1}: {err}") from None
+        if tiny:
+            for text in texts:
+                try:
+                    tiny_priors.check_prompt(text)
+                except ValueError as err:
+                    raise JobError(str(err)) from None
 
 
 def _t5_token_count(tokenizer, text: str) -> int:
@@ -132,16 +137,17 @@ def check_prompt_lengths(prompts: Sequence[str], priors: Priors, *, config: RunC
             clip_toks.append(tok)
     for tok in clip_toks:
         readers.append(("the CLIP text encoder", "", lambda t, k=tok: _clip_token_count(k, t), int(tok.max_length)))
-    for i, p in enumerate(prompts):
-        over = []
-        for name, suffix, count, limit in readers:
-            n = count(p + suffix)
-            if n > limit:
-                with_suffix = f" with the suffix {suffix!r}" if suffix else ""
-                over.append(f"{n} tokens{with_suffix} for {name}, which reads at most {limit}")
-        if over:
-            raise JobError(f"prompt {i + 1} {p!r} is too long: " + "; ".join(over) + " (the rest would never be seen); "
-                           "shorten it")
+    for i, prompt in enumerate(prompts):
+        for p in parse_prompt(prompt).texts:  # a blend's components are read one at a time
+            over = []
+            for name, suffix, count, limit in readers:
+                n = count(p + suffix)
+                if n > limit:
+                    with_suffix = f" with the suffix {suffix!r}" if suffix else ""
+                    over.append(f"{n} tokens{with_suffix} for {name}, which reads at most {limit}")
+            if over:
+                raise JobError(f"prompt {i + 1} {p!r} is too long: " + "; ".join(over) + " (the rest would never be seen); "
+                               "shorten it")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -20,6 +20,7 @@ The run folder (see ``_folder.py`` for its policy)::
                       loss.png       per-step losses of both stages
                       metrics.json   ``metrics.compute_metrics`` against the source, steps, wall time, failures
                       config.json    the prompt, its index and keys, and the resolved settings
+    OUT/index.html, OUT/_report/     the report page of every prompt (``_report.py``), written last
 
 config.json's ``status`` is ``running``, then ``done``, ``failed`` (a non-finite stop or an error), ``stopped``
 (``stop_after``) or ``interrupted`` (Ctrl-C). A prompt whose stage meets a non-finite value stops there: its last
@@ -36,6 +37,7 @@ import platform
 import shutil
 import sys
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -46,9 +48,11 @@ from .. import metrics as _metrics
 from .. import priors as tiny_priors
 from .._io import jsonable, write_json
 from ._config import PRESETS, RunConfig, preset
-from ._folder import CHECKPOINTS, CONFIG, LOCK, SOURCE, TOOL, claim_out, inspect_out, prompt_slugs
+from ._folder import CHECKPOINTS, CONFIG, LOCK, REPORT, SOURCE, TOOL, claim_out, inspect_out, prompt_slugs
 from ._inputs import JobError, check_prompt_lengths, check_prompts, load_models, load_source, load_tiny_spec, needs
-from ._priors import PromptEmbeddings, embed_prompts
+from ._priors import PromptEmbeddings, blended_clip_text, embed_prompts
+from ._prompts import BlendError, parse_prompt
+from ._report import ReportWarning, write_report
 
 FORMAT = 1
 DEFAULT_PROMPTS = ("a giraffe", "a horse", "a pig")
@@ -82,6 +86,10 @@ class Job:
       score_views, evaluator_views: views of the CLIP score and of the tiny evaluator in metrics.json (0 skips).
       dtype: the parameters' dtype for real snapshots, ``"float32"``, ``"float16"`` or ``"bfloat16"`` (the tiny
         priors run in float32).
+      region: deform only this region of the mesh (``geometry.load_region``): an ``.npy`` of one weight in [0, 1] per
+        vertex of the mesh file, or a text file of 0-based vertex indices, in the file's own vertex order; vertices
+        outside it keep their source positions exactly. None = the whole mesh.
+      region_rings: vertex rings over which the region's masks ramp up from its border (None: ``REGION_RINGS``, 2).
     """
 
     mesh: str | os.PathLike | None = None
@@ -111,6 +119,8 @@ class Job:
     score_views: int = _metrics.CLIP_SCORE_VIEWS
     evaluator_views: int = _metrics.EVALUATOR_VIEWS
     dtype: str = "float32"
+    region: str | os.PathLike | None = None
+    region_rings: int | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "prompts", tuple(self.prompts))
@@ -237,6 +247,11 @@ def check_job(job: Job) -> None:
     """The job's own values are in range (JobError naming the flag otherwise); done before OUT is touched."""
     if job.preset not in PRESETS:
         raise JobError(f"preset {job.preset!r} is not one of {', '.join(PRESETS)}")
+    for i, p in enumerate(job.prompts):
+        try:
+            parse_prompt(p)
+        except BlendError as err:
+            raise JobError(f"prompt {i + 1}: {err}") from None
     for name in ("stage1_steps", "stage2_steps"):
         v = getattr(job, name)
         if v is not None and v < 0:
@@ -300,8 +315,9 @@ def versions() -> dict[str, Any]:
     return out
 
 
-def _poisson_system(mesh, systems: dict | None):
-    """The mesh's Poisson system, reused from ``systems`` (a caller-owned dict keyed by the mesh's bytes) when given.
+def _poisson_system(mesh, systems: dict | None, fixed: np.ndarray | None = None):
+    """The mesh's Poisson system (with ``fixed`` Dirichlet vertices: a region's), reused from ``systems`` (a
+    caller-owned dict keyed by the mesh's and the fixed set's bytes) when given.
 
     Jitted steps treat the host factorisation as static (hashed by identity), so callers that run several jobs on one
     mesh in one process (the tests) pass the same dict to compile each stage once.
@@ -310,11 +326,32 @@ def _poisson_system(mesh, systems: dict | None):
 
     V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces)
     if systems is None:
-        return poisson_system(V, F)
-    key = hashlib.sha256(V.tobytes() + F.tobytes()).hexdigest()
+        return poisson_system(V, F, fixed=fixed)
+    key = hashlib.sha256(V.tobytes() + F.tobytes() + (b"" if fixed is None else b"fixed" + np.packbits(fixed).tobytes())).hexdigest()
     if key not in systems:
-        systems[key] = poisson_system(V, F)
+        systems[key] = poisson_system(V, F, fixed=fixed)
     return systems[key]
+
+
+def _load_region(job: Job, mesh):
+    """(the job's ``geometry.Region`` or None, its description for config.json); JobError naming ``--region``."""
+    from .._io import sha256
+    from ..geometry import REGION_RINGS, RegionError, load_region
+
+    rings = job.region_rings
+    if rings is not None and job.region is None:
+        raise JobError(f"--region-rings {rings}: applies with --region")
+    if rings is not None and not (isinstance(rings, int) and rings >= 0):
+        raise JobError(f"--region-rings {rings}: give a non-negative number of vertex rings")
+    if job.region is None:
+        return None, None
+    rings = REGION_RINGS if rings is None else rings
+    try:
+        region = load_region(job.region, mesh, rings=rings)
+    except RegionError as err:
+        raise JobError(f"--region {err}") from None
+    path = Path(job.region)
+    return region, {"path": str(path.resolve()), "sha256": sha256(path), "rings": rings, "free_vertices": region.n_free}
 
 
 def _now() -> str:
@@ -393,9 +430,10 @@ def _check_memory(config: RunConfig, priors, emb: PromptEmbeddings, n_faces: int
 
     n_devices = jax.device_count() if devices == "all" else (devices or 1)
     per_device = -(-n_prompts // n_devices)
-    text_shape = None if emb.cond is None else tuple(emb.cond.shape[1:])
+    text_shape = None if emb.cond is None else tuple(emb.cond.shape[-2:])
+    components = 1 if emb.weights is None else int(emb.weights.shape[1])
     estimates = [stage_memory(st, priors, stage=i, n_faces=n_faces, n_prompts=per_device,
-                              resolution=stage_resolution(st, priors), text_shape=text_shape)
+                              resolution=stage_resolution(st, priors), text_shape=text_shape, components=components)
                  for i, st in ((1, config.stage1), (2, config.stage2)) if st is not None and st.steps > 0]
     message = check_memory(estimates, available_memory())
     if message:
@@ -466,6 +504,7 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
     if job.dtype != "float32" and tiny_used:
         raise JobError(f"--dtype {job.dtype}: applies to real snapshots; the tiny priors run in float32")
     mesh, mesh_desc = load_source(job.mesh, job.up)
+    region, region_desc = _load_region(job, mesh)
     if not force:
         _check_model_memory(job, need_diffusion, need_clip)
     models = load_models(job.model, job.clip, need_diffusion=need_diffusion, need_clip=need_clip, score=job.score_views > 0,
@@ -497,7 +536,7 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
         "models": {k: models.description[k] for k in ("diffusion", "clip")}
         | ({"dtype": job.dtype} if job.dtype != "float32" else {}),  # float32 runs keep their earlier fingerprint
         "run_config": dataclasses.asdict(config),
-    }
+    } | ({"region": region_desc} if region is not None else {})  # runs without a region keep their fingerprint
     fingerprint = hashlib.sha256(json.dumps(jsonable(settings_doc), sort_keys=True).encode()).hexdigest()
     if mode == "resume" and previous.get("fingerprint") != fingerprint:
         old = previous.get("settings", {})
@@ -542,10 +581,10 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
         write_json(out / CONFIG, run_doc)
         return JobResult(out=out, status="stopped", config=config, metrics=[], failures=[], stopped_after=stop_after)
 
-    system = _poisson_system(mesh, systems)
+    system = _poisson_system(mesh, systems, None if region is None else region.fixed)
     V0 = np.broadcast_to(np.asarray(mesh.vertices, np.float64), (len(prompts), mesh.n_vertices, 3)).copy()
     common = dict(seed=config.seed, system=system, out=out, resume=mode == "resume", checkpoint_every=job.checkpoint_every,
-                  devices=devices, progress=progress)
+                  devices=devices, progress=progress, region=region)
     remaining = stop_after
     everyone = list(range(len(prompts)))
     s1 = None
@@ -572,7 +611,7 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
     metric_rows = _metrics.compute_metrics(
         np.asarray(mesh.vertices), list(finals), np.asarray(mesh.faces), prompts, clip=models.score_clip,
         evaluator=None if tiny is None else tiny.evaluator, clip_views=job.score_views, evaluator_views=job.evaluator_views,
-        text_features=None if emb.clip_text is None else np.asarray(emb.clip_text),
+        text_features=blended_clip_text(emb),
     )
     metrics, prompt_docs = [], []
     for i, (p, slug) in enumerate(zip(prompts, slugs)):
@@ -597,6 +636,11 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
     status = "failed" if failures else "done"
     run_doc.update(status=status, failures=failures, finished=_now(), wall_time_s=time.perf_counter() - t_start)
     write_json(out / CONFIG, run_doc)
+    try:  # the page of the finished folder; the run's work is done, so a report that cannot be written only warns
+        write_report(out)
+    except Exception as err:
+        warnings.warn(f"{out / REPORT}: the report page could not be written ({type(err).__name__}: {err}); the run's "
+                      "outputs are complete; pipeline.write_report(OUT) writes it again", ReportWarning, stacklevel=2)
     return JobResult(out=out, status=status, config=config, metrics=metrics, failures=failures, vertices=np.asarray(finals))
 
 
@@ -617,7 +661,7 @@ class StageOutcome:
 
 def run_one_stage(n: int, mesh, priors, emb: PromptEmbeddings, active: list[int], init: np.ndarray, *, config, seed: int,
                   system, out: Path, resume: bool, stop_after: int | None, checkpoint_every: int, devices,
-                  progress: bool) -> StageOutcome:
+                  progress: bool, region=None) -> StageOutcome:
     """Run stage ``n`` for the ``active`` prompts (one vmap), with a progress bar and checkpoints in OUT/checkpoints."""
     from tqdm import tqdm
 
@@ -651,7 +695,7 @@ def run_one_stage(n: int, mesh, priors, emb: PromptEmbeddings, active: list[int]
         result = run_stage(
             mesh, priors, sub, config=config, key=keys, init_vertices=init[idx], system=system, state=state,
             stop_after=stop_after, checkpoint_every=checkpoint_every, on_checkpoint=lambda s: save_state(ckpt, s),
-            on_step=on_step, devices=devices,
+            on_step=on_step, devices=devices, region=region,
         )
     finally:
         bar.close()

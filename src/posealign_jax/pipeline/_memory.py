@@ -68,16 +68,17 @@ def available_memory() -> int | None:
         return None
 
 
-def _model_bytes(config: StageConfig, priors: Priors, batch: int, resolution: int, text_shape) -> int:
+def _model_bytes(config: StageConfig, priors: Priors, batch: int, resolution: int, text_shape, components: int = 1) -> int:
     x = jax.ShapeDtypeStruct((batch, resolution, resolution, 3), jnp.float32)
     if config.uses_diffusion:
         unet = priors.unet
         native = unet.config.sample_size if isinstance(unet.config.sample_size, int) else unet.config.sample_size[0]
         if resolution <= MODEL_CHECK_FACTOR * int(native) or text_shape is None:
             return 0
-        text = jax.ShapeDtypeStruct((2 * batch, *text_shape), jnp.float32)
-        x2 = jax.ShapeDtypeStruct((2 * batch, resolution, resolution, 3), jnp.float32)
-        t = jax.ShapeDtypeStruct((2 * batch,), jnp.float32)
+        b = (components + 1) * batch  # a conditional pass per blend component and the unconditional one
+        text = jax.ShapeDtypeStruct((b, *text_shape), jnp.float32)
+        x2 = jax.ShapeDtypeStruct((b, resolution, resolution, 3), jnp.float32)
+        t = jax.ShapeDtypeStruct((b,), jnp.float32)
         compiled = jax.jit(lambda x, t, s: unet(x, t, s)).lower(x2, t, text).compile()
     else:
         from ..guidance import clip_image_features
@@ -91,14 +92,14 @@ def _model_bytes(config: StageConfig, priors: Priors, batch: int, resolution: in
 
 
 def stage_memory(config: StageConfig, priors: Priors, *, stage: int, n_faces: int, n_prompts: int,
-                 resolution: int, text_shape: tuple[int, int] | None = None) -> MemoryEstimate:
+                 resolution: int, text_shape: tuple[int, int] | None = None, components: int = 1) -> MemoryEstimate:
     """The :class:`MemoryEstimate` of one step of ``config`` for ``n_prompts`` prompts on an ``n_faces`` mesh
-    (``text_shape``: the (L, D) of the U-Net's text states, for SDS stages)."""
+    (``text_shape``: the (L, D) of the U-Net's text states, for SDS stages; ``components``: of a blended prompt)."""
     raster = config.raster or RasterSettings()
     renders = 2 if (config.guidance == "pose_aligned" or config.directional_weight) else 1
     pairs = raster.pairs(n_faces, (resolution, resolution))
     render = renders * n_prompts * config.views * pairs * RENDER_BYTES_PER_PAIR
-    model = _model_bytes(config, priors, n_prompts * config.views, resolution, text_shape)
+    model = _model_bytes(config, priors, n_prompts * config.views, resolution, text_shape, components)
     return MemoryEstimate(stage=stage, render_bytes=int(render), model_bytes=model)
 
 

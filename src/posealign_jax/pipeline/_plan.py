@@ -37,6 +37,7 @@ from ..models import CLIPConfig, T5Config, abstract_clip, abstract_t5, abstract_
 from ._config import RunConfig, StageConfig
 from ._inputs import JobError, load_source, needs
 from ._priors import Priors, PromptEmbeddings
+from ._prompts import blend_table
 from ._stage import _step, step_inputs
 
 __all__ = ["ACCELERATORS", "Accelerator", "EFFICIENCY", "PLAN_FILE", "REFERENCE_MODELS", "check_plan_target", "format_plan", "plan_job", "write_plan"]
@@ -147,11 +148,16 @@ def abstract_priors(model: str, clip: str, *, dtype: str, need_diffusion: bool, 
     return Priors(unet=unet, schedule=schedule, clip=clip_model), sizes, text_shape
 
 
-def _embeddings(n: int, text_shape, clip_width: int | None) -> PromptEmbeddings:
+def _embeddings(n: int, text_shape, clip_width: int | None, components: int = 1) -> PromptEmbeddings:
+    """Zero embeddings of ``n`` prompts of the given shapes; ``components`` > 1: blends of that many (``_prompts.py``)."""
     texts = tuple(f"prompt {i}" for i in range(n))
+    k = () if components == 1 else (components,)
     z = None if text_shape is None else np.zeros((n, *text_shape), np.float32)
+    zk = None if text_shape is None else np.zeros((n, *k, *text_shape), np.float32)
     c = None if clip_width is None else np.zeros((n, clip_width), np.float32)
-    return PromptEmbeddings(texts, cond=z, reference=z, uncond=z, clip_text=c, clip_base=c)
+    ck = None if clip_width is None else np.zeros((n, *k, clip_width), np.float32)
+    w = None if components == 1 else np.full((n, components), 1.0 / components, np.float32)
+    return PromptEmbeddings(texts, cond=zk, reference=zk, uncond=z, clip_text=ck, clip_base=c, weights=w)
 
 
 def _stage_plan(n: int, st: StageConfig, mesh, system, priors: Priors, emb: PromptEmbeddings, resident: int,
@@ -216,7 +222,7 @@ def plan_job(job, *, accelerator: str = "h100-sxm", dtype: str | None = None, lo
     prompts = len(job.prompts)
     per_device = -(-prompts // n_devices)
     clip_width = None if priors.clip is None else int(priors.clip.config.projection_dim)
-    emb = _embeddings(per_device, text_shape, clip_width)
+    emb = _embeddings(per_device, text_shape, clip_width, components=len(blend_table(job.prompts)[0][0]))
     resident = sizes.get("unet", 0) + sizes.get("clip", 0)  # T5 freed after embedding
     stages = {}
     for n, st in ((1, config.stage1), (2, config.stage2)):

@@ -22,6 +22,7 @@ from .._types import Array, Float
 from ..guidance import NoiseSchedule, clip_text_features, load_schedule
 from ..models import CLIP, T5Encoder, UNet, load_clip, load_t5, load_unet
 from ._config import RunConfig
+from ._prompts import blend_table
 
 
 @partial(jax.tree_util.register_dataclass, data_fields=["unet", "schedule", "clip", "text_encoder"], meta_fields=["resolution"])
@@ -87,7 +88,7 @@ def load_priors(
 
 @partial(
     jax.tree_util.register_dataclass,
-    data_fields=["cond", "reference", "uncond", "clip_text", "clip_base"],
+    data_fields=["cond", "reference", "uncond", "clip_text", "clip_base", "weights"],
     meta_fields=["texts"],
 )
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +100,9 @@ class PromptEmbeddings:
       cond / reference / uncond: (P, L, D) the U-Net's text states of the prompt (with the suffix), of the
         reference branch (the prompt or the base prompt) and of the negative prompt.
       clip_text / clip_base: (P, Dc) unit CLIP embeddings of the prompt and of the base prompt.
+      weights: None, or (P, K) when a prompt is a blend (``_prompts.py``): then ``cond``, ``reference`` and
+        ``clip_text`` have a component axis, (P, K, L, D) and (P, K, Dc), and ``weights[p]`` sums to 1 (a prompt with
+        fewer components is padded with weight 0).
     """
 
     texts: tuple[str, ...]
@@ -107,6 +111,7 @@ class PromptEmbeddings:
     uncond: Float[Array, "P L D"] | None = None
     clip_text: Float[Array, "P Dc"] | None = None
     clip_base: Float[Array, "P Dc"] | None = None
+    weights: Float[Array, "P K"] | None = None
 
     @property
     def n_prompts(self) -> int:
@@ -122,7 +127,7 @@ class PromptEmbeddings:
         return PromptEmbeddings(tuple(self.texts[i] for i in idx), *(None if a is None else a[idx] for a in self._leaves()))
 
     def _leaves(self):
-        return (self.cond, self.reference, self.uncond, self.clip_text, self.clip_base)
+        return (self.cond, self.reference, self.uncond, self.clip_text, self.clip_base, self.weights)
 
 
 def _text_states(encoder: Any, texts: list[str]) -> np.ndarray:
@@ -151,27 +156,44 @@ def embed_prompts(priors: Priors, prompts: Sequence[str], *, config: RunConfig =
     for i, p in enumerate(texts):
         if not p.strip():
             raise ValueError(f"embed_prompts: prompt {i} is empty")
+    parts, weights = blend_table(texts)  # BlendError (a ValueError) for a bad blend
+    P, K = len(texts), len(parts[0])
+    flat = [t for row in parts for t in row]  # prompt-major: component k of prompt p at p * K + k
+
+    def per_prompt(a: np.ndarray) -> np.ndarray:  # (P K, ...) -> (P, ...) or, for blends, (P, K, ...)
+        return a.reshape(P, *a.shape[1:]) if K == 1 else a.reshape(P, K, *a.shape[1:])
+
     stages = [s for s in (config.stage1, config.stage2) if s is not None]
-    out: dict[str, Any] = {}
+    out: dict[str, Any] = {} if K == 1 else {"weights": jnp.asarray(weights, jnp.float32)}
     if any(s.uses_diffusion for s in stages):
         if priors.unet is None or priors.schedule is None:
             raise ValueError("embed_prompts: SDS guidance needs Priors.unet and Priors.schedule")
-        P = len(texts)
+        n = len(flat)
         states = _text_states(
             priors.text_encoder,
-            [t + config.prompt_suffix for t in texts] + [config.negative_prompt, config.base_prompt + config.prompt_suffix],
+            [t + config.prompt_suffix for t in flat] + [config.negative_prompt, config.base_prompt + config.prompt_suffix],
         )
         if states.shape[-1] != priors.unet.config.text_dim:
             raise ValueError(
                 f"embed_prompts: text states have width {states.shape[-1]}, the U-Net takes {priors.unet.config.text_dim}"
             )
-        cond, uncond, base = states[:P], np.repeat(states[P : P + 1], P, 0), np.repeat(states[P + 1 :], P, 0)
+        cond, uncond = per_prompt(states[:n]), np.repeat(states[n : n + 1], P, 0)
+        base = np.broadcast_to(states[n + 1 :] if K == 1 else states[n + 1 :][:, None], cond.shape)
         same = all(s.reference_prompt == "same" for s in stages if s.uses_diffusion)
         out.update(cond=jnp.asarray(cond), uncond=jnp.asarray(uncond), reference=jnp.asarray(cond if same else base))
     if any(s.guidance == "clip" for s in stages):
         if priors.clip is None:
             raise ValueError("embed_prompts: the CLIP loss needs Priors.clip")
-        feats = np.asarray(clip_text_features(priors.clip, list(texts) + [config.base_prompt]))
-        out.update(clip_text=jnp.asarray(feats[:-1]), clip_base=jnp.asarray(np.repeat(feats[-1:], len(texts), 0)))
+        feats = np.asarray(clip_text_features(priors.clip, flat + [config.base_prompt]))
+        out.update(clip_text=jnp.asarray(per_prompt(feats[:-1])), clip_base=jnp.asarray(np.repeat(feats[-1:], P, 0)))
     return PromptEmbeddings(texts=texts, **out)
+
+
+def blended_clip_text(emb: PromptEmbeddings) -> np.ndarray | None:
+    """(P, Dc) each prompt's CLIP text target for scoring: its embedding, or a blend's weighted sum of its components'
+    (so that ``f · t`` is the weighted mean of the components' scores); None without CLIP text embeddings."""
+    if emb.clip_text is None:
+        return None
+    t = np.asarray(emb.clip_text)
+    return t if emb.weights is None else np.einsum("pk,pkd->pd", np.asarray(emb.weights), t)
 

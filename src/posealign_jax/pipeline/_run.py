@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import jax
 import numpy as np
 
-from ..geometry import Mesh, PoissonSystem, poisson_system
+from ..geometry import Mesh, PoissonSystem, Region, poisson_system
 from ._config import RunConfig, Stage1Config, Stage2Config
 from ._priors import Priors, PromptEmbeddings, embed_prompts
 from ._stage import StageResult, run_stage
@@ -55,19 +55,24 @@ def run(
     config: RunConfig = RunConfig(),
     system: PoissonSystem | None = None,
     devices=None,
+    region: Region | None = None,
 ) -> RunResult:
     """Deform ``mesh`` toward every prompt: Stage I (if configured) then Stage II, all prompts in one vmap.
 
     Prompts are embedded once (:func:`embed_prompts`); one Poisson system serves both stages. A prompt whose
-    Stage I hit a non-finite value goes into Stage II from its last good Stage I mesh.
+    Stage I hit a non-finite value goes into Stage II from its last good Stage I mesh. ``region``
+    (:func:`~posealign_jax.geometry.region_mask`, any preset): only it deforms, in both stages; vertices outside
+    it keep their source positions exactly (``system``, when given, must be built with ``fixed=region.fixed``).
     """
     emb = prompts if isinstance(prompts, PromptEmbeddings) else embed_prompts(priors, prompts, config=config)
     if system is None:
-        system = poisson_system(np.asarray(mesh.vertices, np.float64), mesh.faces)
+        system = poisson_system(np.asarray(mesh.vertices, np.float64), mesh.faces, fixed=None if region is None else region.fixed)
     r1 = None
     init = None
     if config.stage1 is not None:
-        r1 = stage1(mesh, priors, emb, key=stage_key(config.seed, 1), config=config.stage1, system=system, devices=devices)
+        r1 = stage1(mesh, priors, emb, key=stage_key(config.seed, 1), config=config.stage1, system=system, devices=devices,
+                    region=region)
         init = r1.vertices
-    r2 = stage2(mesh, priors, emb, key=stage_key(config.seed, 2), config=config.stage2, init_vertices=init, system=system, devices=devices)
+    r2 = stage2(mesh, priors, emb, key=stage_key(config.seed, 2), config=config.stage2, init_vertices=init, system=system,
+                devices=devices, region=region)
     return RunResult(config=config, prompts=emb, stage1=r1, stage2=r2)

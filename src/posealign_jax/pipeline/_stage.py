@@ -10,6 +10,14 @@ normals n (the normal column does not enter ``Gᵀ M J``, and J0 = I for the sou
 ``S`` is linear, so this equals solving for ``r`` directly; it returns ``V_init`` *exactly* at ``r = r0`` (zero
 steps give back the input mesh) and keeps float32 round-off to the size of the change.
 
+**A region** (``region=``, :func:`~posealign_jax.geometry.region_mask`: localized deformation) makes it
+``V = V_init + S_C(m ⊙ (r − r0))``: ``m`` the region's per-vertex (δ) or per-face (J) mask, 0 outside the region and
+ramping up to 1 inside it, and ``S_C`` = :func:`~posealign_jax.geometry.poisson_change` of the Poisson system built
+with the region's fixed vertices as Dirichlet vertices (``poisson_system(V0, F, fixed=region.fixed)``): zero at
+every fixed vertex, so vertices outside the region keep ``V_init`` bit for bit (no re-centring: the fixed vertices
+anchor the translation; a component with no fixed vertex is re-centred as without a region). The regulariser sees
+the representation that acts, ``r0 + m ⊙ (r − r0)``, so parameters outside the region get no gradient at all.
+
 **Objective** per prompt and step (``StageConfig``): ``guidance_weight · G + R`` with G the CLIP loss over
 ``views`` random cameras (random backgrounds), or the mean over views of the (pose-aligned) SDS loss (white
 background, images mapped to [-1, 1]; the source rendered from the same cameras is the reference), and R the
@@ -50,7 +58,8 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .._types import Array, Float, Int
-from ..geometry import Mesh, PoissonSystem, face_jacobians, face_normals, jacobian_rhs, laplacian_coordinates, poisson_system, solve_poisson
+from ..geometry import (Mesh, PoissonSystem, Region, face_jacobians, face_normals, jacobian_rhs, laplacian_coordinates, poisson_change,
+                        poisson_system, region_change, solve_poisson)
 from ..guidance import SDSReference, clip_loss, sds
 from ..render import RasterSettings, RenderOverflowError, backgrounds, plan_capacity, render, sample_cameras
 from ._config import StageConfig
@@ -88,15 +97,16 @@ class StageState(NamedTuple):
     failed_step: Int[Array, "P"]
 
 
-@partial(jax.tree_util.register_dataclass, data_fields=["system", "V0", "F", "priors"], meta_fields=[])
+@partial(jax.tree_util.register_dataclass, data_fields=["system", "V0", "F", "priors", "region"], meta_fields=[])
 @dataclasses.dataclass(frozen=True)
 class _Shared:
-    """What every prompt shares: the Poisson system, the source (V0, F) and the models."""
+    """What every prompt shares: the Poisson system, the source (V0, F), the models and the region (or None)."""
 
     system: PoissonSystem
     V0: Float[Array, "V 3"]
     F: Int[Array, "F 3"]
     priors: Priors
+    region: Region | None = None
 
 
 @partial(jax.tree_util.register_dataclass, data_fields=["emb", "V_init", "r0", "guidance_scale"], meta_fields=[])
@@ -176,10 +186,15 @@ def laplacian_mass_scale(system: PoissonSystem) -> Float[Array, "V"]:
     return mass * (LAPLACIAN_REFERENCE_VERTICES / jnp.sum(areas))
 
 
-def delta_vertices(system: PoissonSystem, kind: str, d: Array) -> Float[Array, "V 3"]:
-    """``S(d)``: the vertex change of a representation change d (the Poisson solve without re-centring)."""
+def delta_vertices(system: PoissonSystem, kind: str, d: Array, *, region: Region | None = None) -> Float[Array, "V 3"]:
+    """``S(d)``: the vertex change of a representation change d (the Poisson solve without re-centring); with a
+    ``region``, of its masked change (module docstring; ``system`` is then built with the region's fixed vertices)."""
+    if region is not None:
+        d = region_change(region, d)
     b = laplacian_mass_scale(system).astype(d.dtype)[:, None] * d if kind == "laplacian" else jacobian_rhs(system, d)
-    return solve_poisson(system, b) - system.component_means.astype(b.dtype)[system.components]
+    if system.fixed is None:  # kept as it was (bit for bit) for systems without fixed vertices
+        return solve_poisson(system, b) - system.component_means.astype(b.dtype)[system.components]
+    return poisson_change(system, b)  # zero at the fixed vertices
 
 
 def _regularizer(r: Array, config: StageConfig) -> Float[Array, ""]:
@@ -200,7 +215,11 @@ def _regularizer(r: Array, config: StageConfig) -> Float[Array, ""]:
 
 def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, settings, resolution):
     k_cam, k_bg, k_guide = keys
-    V = local.V_init + delta_vertices(shared.system, config.representation, r - local.r0)
+    d = r - local.r0
+    if shared.region is not None:
+        d = region_change(shared.region, d)
+        r = local.r0 + d  # the representation that acts (the regulariser's)
+    V = local.V_init + delta_vertices(shared.system, config.representation, d)
     cams, lights = sample_cameras(k_cam, config.views, config=config.camera)
     draw = partial(render, F=shared.F, cameras=cams, lights=lights, resolution=resolution, settings=settings, on_overflow="flag")
     emb, priors, sg = local.emb, shared.priors, jax.lax.stop_gradient
@@ -213,7 +232,7 @@ def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, 
             src_img = draw(shared.V0, background=bg)
             src, overflow = sg(src_img.rgb), overflow | jnp.any(src_img.overflow)
         g = clip_loss(
-            priors.clip, img.rgb, emb.clip_text, source_images01=src, base_text=emb.clip_base,
+            priors.clip, img.rgb, emb.clip_text, text_weights=emb.weights, source_images01=src, base_text=emb.clip_base,
             directional_weight=config.directional_weight,
         )
     else:
@@ -225,7 +244,7 @@ def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, 
             overflow = overflow | jnp.any(src_img.overflow)
             reference = SDSReference(x0=sg(src_img.rgb * 2.0 - 1.0), cond=emb.reference, uncond=emb.uncond, ratio=config.reference_ratio)
         out = sds(
-            priors.unet, priors.schedule, img.rgb * 2.0 - 1.0, key=k_guide, cond=emb.cond, uncond=emb.uncond,
+            priors.unet, priors.schedule, img.rgb * 2.0 - 1.0, key=k_guide, cond=emb.cond, uncond=emb.uncond, cond_weights=emb.weights,
             guidance_scale=local.guidance_scale, t_range=config.t_range, reference=reference, sharing=config.sharing,
         )
         g = out.loss / config.views
@@ -277,8 +296,8 @@ def _static_config(config: StageConfig) -> StageConfig:
 
 
 @partial(jax.jit, static_argnames=("kind",))
-def _deltas(params, r0, system, *, kind):
-    return jax.vmap(lambda r, r_0: delta_vertices(system, kind, r - r_0))(params, r0)
+def _deltas(params, r0, system, region, *, kind):
+    return jax.vmap(lambda r, r_0: delta_vertices(system, kind, r - r_0, region=region))(params, r0)
 
 
 # --- set-up, placement and the host loop ---------------------------------------------------------------------------
@@ -345,11 +364,27 @@ def initial_state(
     init_vertices: Float[np.ndarray, "P V 3"] | None = None,
     system: PoissonSystem | None = None,
 ) -> StageState:
-    """The state a stage starts from (also the template :func:`load_state` fills)."""
+    """The state a stage starts from (also the template :func:`load_state` fills; a region does not change it)."""
     return _setup(mesh, prompts, config=config, key=key, init_vertices=init_vertices, system=system)[0]
 
 
-def _setup(mesh, prompts, *, config, key, init_vertices, system):
+def _region_system(mesh: Mesh, V0: np.ndarray, system: PoissonSystem | None, region: Region | None) -> PoissonSystem:
+    """The stage's Poisson system: ``system``, or one built (with the region's fixed vertices); checked against both."""
+    if region is not None:
+        if not isinstance(region, Region):
+            raise ValueError(f"region must be a posealign_jax.geometry.Region (see region_mask), got {type(region).__name__}")
+        if np.shape(region.weights) != (mesh.n_vertices,) or np.shape(region.face_mask) != (mesh.n_faces,):
+            raise ValueError(f"region is for {np.shape(region.weights)[0]} vertices / {np.shape(region.face_mask)[0]} faces, "
+                             f"the mesh has {mesh.n_vertices} / {mesh.n_faces}")
+    if system is None:
+        return poisson_system(V0, mesh.faces, fixed=None if region is None else region.fixed)
+    if region is not None and (system.fixed is None or not np.array_equal(np.asarray(system.fixed), region.fixed)):
+        raise ValueError("system was not built with the region's fixed vertices: pass "
+                         "poisson_system(V0, F, fixed=region.fixed), or no system")
+    return system
+
+
+def _setup(mesh, prompts, *, config, key, init_vertices, system, region=None):
     if not isinstance(mesh, Mesh):
         raise ValueError(f"mesh must be a posealign_jax.geometry.Mesh (see load_mesh), got {type(mesh).__name__}")
     if not isinstance(prompts, PromptEmbeddings):
@@ -359,8 +394,7 @@ def _setup(mesh, prompts, *, config, key, init_vertices, system):
     _check_embeddings(config, prompts)
     Pn = prompts.n_prompts
     V0 = np.asarray(mesh.vertices, np.float64)
-    if system is None:
-        system = poisson_system(V0, mesh.faces)
+    system = _region_system(mesh, V0, system, region)
     if system.n_vertices != mesh.n_vertices or system.n_faces != mesh.n_faces:
         raise ValueError(f"system is for {system.n_vertices} vertices / {system.n_faces} faces, the mesh has {mesh.n_vertices} / {mesh.n_faces}")
     if init_vertices is None:
@@ -480,6 +514,7 @@ def run_stage(
     on_checkpoint: Callable[[StageState], None] | None = None,
     on_step: Callable[[int, np.ndarray], None] | None = None,
     devices: int | str | Sequence[Any] | None = None,
+    region: Region | None = None,
 ) -> StageResult:
     """Run one stage for all prompts at once (module docstring); :func:`stage1` / :func:`stage2` set its defaults.
 
@@ -492,13 +527,15 @@ def run_stage(
       checkpoint_every / on_checkpoint: call ``on_checkpoint(state)`` every so many steps and at the end.
       on_step: ``on_step(step, total_losses)`` after every step (progress bars).
       devices: shard the prompt axis over devices: None (no sharding), a count, ``"all"`` or a device list.
+      region: deform only this :class:`~posealign_jax.geometry.Region` (module docstring); ``system``, when given,
+        must be built with its fixed vertices. Vertices outside it keep ``init_vertices``.
 
     Raises:
       ValueError: bad inputs, a model or embedding the stage needs is missing.
       RenderOverflowError: the renderer's buffers overflowed after ``MAX_OVERFLOW_RETRIES`` enlargements.
     """
     start_state, local, system, V0_32, F, V_init = _setup(
-        mesh, prompts, config=config, key=key, init_vertices=init_vertices, system=system
+        mesh, prompts, config=config, key=key, init_vertices=init_vertices, system=system, region=region
     )
     if state is not None:
         state = load_state(state, like=start_state) if isinstance(state, (str, os.PathLike)) else _check_like(state, start_state)
@@ -506,7 +543,8 @@ def run_stage(
         state = start_state
     resolution = _resolution(config, priors)
     settings = config.raster or _plan(config, V_init, np.asarray(mesh.faces), resolution)
-    shared = _Shared(system=system, V0=V0_32, F=F, priors=priors.for_device())
+    region = None if region is None else jax.tree_util.tree_map(jnp.asarray, region)  # on the device once, not per step
+    shared = _Shared(system=system, V0=V0_32, F=F, priors=priors.for_device(), region=region)
     Pn = prompts.n_prompts
     dmesh = _device_mesh(devices)
     pad = 0 if dmesh is None else (-Pn) % dmesh.size
@@ -545,7 +583,7 @@ def run_stage(
     final = _unpad(run_state, Pn)
     if on_checkpoint is not None and steps_run:
         on_checkpoint(final)
-    deltas = np.asarray(_deltas(final.params, local.r0, system, kind=config.representation), np.float64)
+    deltas = np.asarray(_deltas(final.params, local.r0, system, region, kind=config.representation), np.float64)
     return StageResult(
         vertices=V_init + deltas, state=final, texts=prompts.texts, config=config, settings=settings,
         steps_run=steps_run, compiles=compiles, wall_time=wall,
@@ -554,28 +592,28 @@ def run_stage(
 
 def step_inputs(
     mesh: Mesh, priors: Priors, prompts: PromptEmbeddings, *, config: StageConfig, system: PoissonSystem | None = None,
-    key=0,
+    key=0, region: Region | None = None,
 ) -> tuple[tuple, dict[str, Any]]:
     """``(args, static)`` of the stage's first step as :func:`run_stage` calls ``_step(*args, **static)`` (the same
     renderer buffers): what :func:`lower_step` lowers, and what a benchmark runs the compiled step on."""
     state, local, system, V0_32, F, V_init = _setup(
-        mesh, prompts, config=config, key=jax.random.PRNGKey(key), init_vertices=None, system=system
+        mesh, prompts, config=config, key=jax.random.PRNGKey(key), init_vertices=None, system=system, region=region
     )
     resolution = _resolution(config, priors)
     settings = config.raster or _plan(config, V_init, np.asarray(mesh.faces), resolution)
-    shared = _Shared(system=system, V0=V0_32, F=F, priors=priors.for_device())
+    shared = _Shared(system=system, V0=V0_32, F=F, priors=priors.for_device(), region=region)
     return (state, local, shared), {"config": _static_config(config), "settings": settings, "resolution": resolution,
                                     "mesh": None}
 
 
 def lower_step(
     mesh: Mesh, priors: Priors, prompts: PromptEmbeddings, *, config: StageConfig, system: PoissonSystem | None = None,
-    key=0,
+    key=0, region: Region | None = None,
 ):
     """The stage's step for these prompts, lowered (``jax.stages.Lowered``) and not run: what :func:`run_stage`
     compiles. ``priors`` may be abstract (``models.abstract_unet`` and friends: ShapeDtypeStruct parameters), so
     that a step's memory and FLOPs can be planned without any weight."""
-    args, static = step_inputs(mesh, priors, prompts, config=config, system=system, key=key)
+    args, static = step_inputs(mesh, priors, prompts, config=config, system=system, key=key, region=region)
     return _step.lower(*args, **static)
 
 
