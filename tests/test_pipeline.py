@@ -352,6 +352,35 @@ def test_four_device_sharded_run_equals_the_unsharded_one():
     assert moved > 0 and err <= SHARD_TOL and loss_err <= 1e-5 and compiles == 1, line
 
 
+DISTRIBUTED_SCRIPT = SHARD_SCRIPT.replace(
+    "assert jax.device_count() == 4, jax.devices()",
+    "import sys; pl.initialize_distributed(coordinator_address=sys.argv[2], num_processes=2, process_id=int(sys.argv[1]))\n"
+    "assert jax.device_count() == 4 and jax.local_device_count() == 2, jax.devices()",
+).replace("devices=4)", 'devices="all")')
+
+
+@pytest.mark.slow  # two processes compiling at once: about 2 minutes of both cores
+def test_two_processes_joined_by_jax_distributed_give_the_single_process_result():
+    """Two processes on localhost (2 CPU devices each) joined by ``pl.initialize_distributed``: the prompt axis sharded
+    over all 4 devices gives what one process gives unsharded, and both processes hold the whole result."""
+    import socket
+
+    with socket.socket() as sock:  # a free port for the coordinator
+        sock.bind(("localhost", 0))
+        address = f"localhost:{sock.getsockname()[1]}"
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+    procs = [subprocess.Popen([sys.executable, "-c", DISTRIBUTED_SCRIPT, str(i), address], env=env, cwd=REPO,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    outs = [p.communicate(timeout=900) for p in procs]
+    for p, (out, err) in zip(procs, outs):
+        assert p.returncode == 0, err[-4000:]
+    results = [[float(v) for v in [ln for ln in out.splitlines() if ln.startswith("RESULT")][-1].split()[1:]] for out, _ in outs]
+    for err, moved, loss_err, compiles in results:
+        assert moved > 0 and err <= SHARD_TOL and loss_err <= 1e-5 and compiles == 1, results
+    assert results[0] == results[1]  # each process compared the same gathered result with the same unsharded one
+
+
 def test_real_snapshots_load_and_run_in_half_precision(world, snapshots, tmp_path):
     """``--dtype float16``: ``load_models`` converts real snapshots' weights; both stages run on them."""
     root, clip_dir = snapshots

@@ -674,7 +674,9 @@ def load_state(path: str | os.PathLike, *, like: StageState) -> StageState:
 def initialize_distributed(**kwargs) -> None:
     """Join a multi-host run: ``jax.distributed.initialize(**kwargs)`` (call first, on every host).
 
-    After it, ``devices="all"`` shards the prompt axis over every host's devices; each host builds the same inputs
-    from the same seed, and results are gathered to every host. Not exercised by the tests (one host here).
+    After it, ``devices="all"`` shards the prompt axis of ``run_stage`` / ``run`` over every host's devices; each host
+    builds the same inputs from the same seed, and results are gathered to every host (tested with two processes on
+    one machine: the result equals one process's unsharded run). ``run_job`` and the sweep write folders from one
+    process: across machines, split a sweep with ``--shard`` instead.
     """
     jax.distributed.initialize(**kwargs)
