@@ -345,3 +345,28 @@ def test_both_stages_two_meshes_and_a_guidance_axis_sharded_in_three(root, capsy
     assert np.abs(g10 - g5).max() > 0
     rc = json.loads((whole / "cells" / "pig__posealign__s0__g5" / "config.json").read_text())["settings"]["run_config"]
     assert rc["stage2"]["guidance_scale"] == 5.0
+
+
+@pytest.mark.slow
+def test_the_issues_grid_two_shards_one_killed_and_rerun_give_the_unsharded_table(root, capsys):
+    """The acceptance grid: 2 meshes × 3 prompts × 2 seeds × 2 presets at 2 + 2 steps; shards 0/2 and 1/2 (shard 1
+    stopped inside a cell, as a kill leaves it, then rerun: only its missing cells run), collected, equal one sweep."""
+    write_creature_obj(root / "pig3.obj", "pig", "standing")
+    settings = {k: v for k, v in SETTINGS.items() if k != "stage2_steps"}  # the bundle's recommended 2 + 2 steps
+    doc = grid_doc(meshes=["creature.obj", "pig3.obj"], prompts=["a giraffe", "a horse", "a pig"], settings=settings)
+    (root / "issue.toml").write_text(toml(doc))
+    whole, split = root / "issue_whole", root / "issue_split"
+    assert main([root / "issue.toml", "--out", whole, "--quiet", "--collect"]) == 0
+    assert main([root / "issue.toml", "--out", split, "--shard", "0/2", "--quiet"]) == 0
+    # 6 steps: its first cell (2 + 2 steps) finished, its second stopped at the end of Stage I
+    assert main([root / "issue.toml", "--out", split, "--shard", "1/2", "--stop-after", "6", "--quiet"]) == 0
+    done_before = {c.name: files_of(c) for c in (split / "cells").iterdir() if pl.cell_state(c) == "finished"}
+    assert len(done_before) == 5  # shard 0's four cells and shard 1's first
+    capsys.readouterr()
+    assert main([root / "issue.toml", "--out", split, "--shard", "1/2", "--quiet"]) == 0
+    assert "shard 1/2: 4 cell(s): 2 run, 1 resumed, 1 finished before" in capsys.readouterr().out
+    assert {name: files_of(split / "cells" / name) for name in done_before} == done_before
+    assert main(["--collect", split]) == 0
+    assert (split / "table.csv").read_bytes() == (whole / "table.csv").read_bytes()
+    rows = read_rows(whole / "table.csv")
+    assert len(rows) == 2 * 3 * 2 * 2 and all(r["status"] == "done" for r in rows)
