@@ -10,10 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.sparse.linalg as spla
-import trimesh
 from jax.test_util import check_grads
 
 from conftest import SHARED_MESHES
+from test_poisson import two_spheres
 from posealign_jax.geometry import (
     RegionError,
     face_jacobians,
@@ -21,7 +21,6 @@ from posealign_jax.geometry import (
     laplacian_coordinates,
     load_mesh,
     load_region,
-    mesh_from_arrays,
     poisson_change,
     poisson_system,
     region_change,
@@ -40,14 +39,6 @@ def strip(n: int = 10):
     V = np.array([[i, j, 0.0] for i in range(n) for j in (0, 1)])
     F = np.array([f for i in range(n - 1) for f in ([2 * i, 2 * i + 2, 2 * i + 1], [2 * i + 1, 2 * i + 2, 2 * i + 3])])
     return V, F
-
-
-def two_spheres():
-    a = trimesh.creation.icosphere(subdivisions=1)
-    b = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
-    b.apply_translation([2.5, 0.3, 0])
-    both = trimesh.util.concatenate([a, b])
-    return mesh_from_arrays(both.vertices, both.faces)
 
 
 def half_and_whole(mesh):
