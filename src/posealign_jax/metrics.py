@@ -34,6 +34,7 @@ Public names:
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Sequence
@@ -102,13 +103,20 @@ def world_volume_ratio(species: str, pose: str, source_volume: float, *, n: int 
     """Mean signed volume of ``n`` held-out tiny-world creatures of ``species`` in ``pose`` (each scaled into
     [-1, 1]³ by its bounding box; seeds after the first held-out one) divided by ``source_volume`` (the source's,
     scaled the same way)."""
+    return _world_volume(species, pose, n) / source_volume
+
+
+@functools.lru_cache(maxsize=64)
+def _world_volume(species: str, pose: str, n: int) -> float:
+    """The mean normalised volume of :func:`world_volume_ratio`'s creatures: deterministic in its arguments (the
+    creatures are built from fixed seeds), so it is computed once per process; each creature takes seconds to build."""
     from .priors import world
 
     vols = []
     for k in range(1, n + 1):
         m = world.make_creature(species, pose, seed=world.HELD_OUT.seed_start + k)
         vols.append(signed_volume(_unit_box(m.vertices), np.asarray(m.faces)))
-    return float(np.mean(vols)) / source_volume
+    return float(np.mean(vols))
 
 
 def clean_mesh_gates(result: dict[str, Any], *, reference_volume_ratio: float | None = None,
