@@ -84,6 +84,18 @@ def _vertex_adjacency(F: np.ndarray, n: int) -> sp.csr_matrix:
     return ((A + A.T) > 0).astype(np.int8).tocsr()
 
 
+
+def _check_weights(w: np.ndarray, prefix: str, sep: str = ":") -> None:
+    """RegionError (its message starting with ``prefix``) unless every weight is finite and in [0, 1]."""
+    bad = ~np.isfinite(w)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise RegionError(f"{prefix}weight of vertex {i} is not finite ({w[i]})")
+    bad = (w < 0) | (w > 1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise RegionError(f"{prefix}weights must lie in [0, 1]{sep} vertex {i} has {w[i]:g} ({int(bad.sum())} outside)")
+
 def region_mask(F: Int[np.ndarray, "F 3"], weights: Float[np.ndarray, "V"], *, rings: int = REGION_RINGS) -> Region:
     """The :class:`Region` of per-vertex ``weights`` on the mesh with faces ``F`` (host side, once).
 
@@ -107,13 +119,7 @@ def region_mask(F: Int[np.ndarray, "F 3"], weights: Float[np.ndarray, "V"], *, r
         raise RegionError(f"faces {F.shape} do not fit {n} region weights (one per mesh vertex)")
     if not (isinstance(rings, (int, np.integer)) and not isinstance(rings, bool) and rings >= 0):
         raise RegionError(f"rings must be a non-negative integer, got {rings!r}")
-    bad = ~np.isfinite(w)
-    if bad.any():
-        raise RegionError(f"region weight of vertex {int(np.argmax(bad))} is not finite ({w[np.argmax(bad)]})")
-    bad = (w < 0) | (w > 1)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise RegionError(f"region weights must lie in [0, 1]: vertex {i} has {w[i]:g} ({int(bad.sum())} outside)")
+    _check_weights(w, "region ")
     free = w > 0
     if not free.any():
         raise RegionError("the region is empty: no vertex has a positive weight")
@@ -165,13 +171,7 @@ def _read_npy(path: Path, table: np.ndarray, where: str) -> np.ndarray:
         raise RegionError(f"{path}: has shape {values.shape}; {where} has {table.shape[0]} vertices: give one weight "
                           "per vertex, in the file's vertex order")
     values = values.astype(np.float64)
-    bad = ~np.isfinite(values)
-    if bad.any():
-        raise RegionError(f"{path}: the weight of vertex {int(np.argmax(bad))} is not finite ({values[np.argmax(bad)]})")
-    bad = (values < 0) | (values > 1)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise RegionError(f"{path}: weights must lie in [0, 1]; vertex {i} has {values[i]:g} ({int(bad.sum())} outside)")
+    _check_weights(values, f"{path}: ", sep=";")
     return values
 
 
