@@ -8,6 +8,15 @@ bench_pipeline.py, whose ``--json`` rows it matches by their non-timing fields.
 
     .venv/bin/python benchmarks/ab.py --old 82090d6 --rounds 3 -- benchmarks/bench_render.py --res 64 --meshes 20k --no-naive
     .venv/bin/python benchmarks/ab.py --old 82090d6 --rounds 2 -- benchmarks/bench_pipeline.py --default-job --stages 2 --prompts 3
+
+An old commit may import packages this checkout no longer depends on (82090d6 imports lineax and optimistix);
+install them outside the environment and name the folder with ``--old-path``:
+
+    .venv/bin/pip install --target /tmp/oldsite --no-deps lineax equinox optimistix
+    .venv/bin/python benchmarks/ab.py --old 82090d6 --old-path /tmp/oldsite -- ...
+
+A benchmark script that has since moved to names the old tree lacks runs on the old side as it was at
+``--old-script-rev`` (e.g. 320398a, whose ``bench_pipeline.py`` times the same step through the old names).
 """
 
 from __future__ import annotations
@@ -36,8 +45,8 @@ def worktree(rev: str, where: Path) -> Path:
     return where
 
 
-def run(script: list[str], src: Path, out: Path) -> list[dict]:
-    env = {**os.environ, "PYTHONPATH": str(src)}
+def run(script: list[str], src: str, out: Path) -> list[dict]:
+    env = {**os.environ, "PYTHONPATH": src + os.pathsep + str(ROOT / "benchmarks")}
     subprocess.check_call([sys.executable, *script, "--json", str(out)], env=env, cwd=ROOT)
     return json.loads(out.read_text())["rows"]
 
@@ -46,21 +55,32 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--old", required=True, help="the commit to compare against")
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--old-path", default=None,
+                    help="a folder added to the old side's PYTHONPATH (packages the old commit needs, this one does not)")
+    ap.add_argument("--old-script-rev", default=None,
+                    help="run the benchmark script as it was at this commit on the old side")
     ap.add_argument("--worktree", type=Path, default=ROOT / "experiments" / "_work" / "ab_worktree")
     ap.add_argument("script", nargs=argparse.REMAINDER, help="-- then the benchmark script and its arguments")
     args = ap.parse_args(argv)
     script = args.script[1:] if args.script[:1] == ["--"] else args.script
     if not script:
         ap.error("give the benchmark after --")
-    old_src = worktree(args.old, args.worktree) / "src"
-    sides = {"old": old_src, "new": ROOT / "src"}
+    old_src = str(worktree(args.old, args.worktree) / "src")
+    if args.old_path:
+        old_src += os.pathsep + str(Path(args.old_path).resolve())
+    sides = {"old": old_src, "new": str(ROOT / "src")}
     results: dict[str, list[list[dict]]] = {"old": [], "new": []}
     with tempfile.TemporaryDirectory() as tmp:
+        scripts = {"old": script, "new": script}
+        if args.old_script_rev:
+            old_copy = Path(tmp) / Path(script[0]).name
+            old_copy.write_text(subprocess.check_output(["git", "-C", str(ROOT), "show", f"{args.old_script_rev}:{script[0]}"], text=True))
+            scripts["old"] = [str(old_copy), *script[1:]]
         for r in range(args.rounds):
             order = ("old", "new") if r % 2 == 0 else ("new", "old")
             for side in order:
-                print(f"# round {r + 1}/{args.rounds}: {side} ({sides[side]})", flush=True)
-                results[side].append(run(script, sides[side], Path(tmp) / f"{side}{r}.json"))
+                print(f"# round {r + 1}/{args.rounds}: {side} ({sides[side]}; {scripts[side][0]})", flush=True)
+                results[side].append(run(scripts[side], sides[side], Path(tmp) / f"{side}{r}.json"))
     timing = lambda k: k.endswith("_s")  # noqa: E731
     first = results["new"][0]
     print(f"\n# {' '.join(script)}; old = {args.old}, new = this checkout; medians of {args.rounds} alternating rounds")

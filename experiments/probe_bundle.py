@@ -21,7 +21,9 @@ from pathlib import Path
 from flax import serialization
 
 from posealign_jax import priors as ppriors
-from posealign_jax.models import save_unet, with_attention_positions
+import jax
+
+from posealign_jax.models import save_unet, unet_from_config, with_attention_positions
 
 SHIPPED_TINY = Path(ppriors.__file__).parent / "weights" / "tiny"
 
@@ -43,7 +45,10 @@ def main(argv=None) -> int:
     base = ppriors.load(a.base)
     raw = a.params.read_bytes()
     template = base.unet
-    if b"to_q_pos" in raw:  # a run with --positions: the U-Net has the attention position terms
+    scratch = a.params.parent / "unet_config.json"
+    if scratch.exists():  # a train_sharing.py --scratch run: its own architecture
+        template = unet_from_config(json.loads(scratch.read_text()), key=jax.random.PRNGKey(0))
+    elif b"to_q_pos" in raw:  # a run with --positions: the U-Net has the attention position terms
         template = with_attention_positions(template)
     params = serialization.from_bytes(template.params, raw)
     shutil.copytree(Path(a.base), a.out)

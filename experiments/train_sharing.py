@@ -57,8 +57,43 @@ def render_set(seeds: int, views: int, res: int, key):
                 cams, lights = cams_of[i]
                 st = render.plan_capacity(V, F, cams, resolution=res, headroom=2.0)
                 imgs.append(np.asarray(render.render(V, F, cams, resolution=res, lights=lights, background="white", settings=st).rgb) * 2 - 1)
+                # every creature has its own face count, so its own compiled renderer: without clearing, a few
+                # hundred of them exhaust the process's memory maps (LLVM "Cannot allocate memory")
+                jax.clear_caches()
             out[(sp, pose)] = np.stack(imgs).astype(np.float32)
     return out
+
+
+def scratch_unet(config, pos_init: float, *, seed: int):
+    """A random U-Net: ``config`` with attention at every level and position terms, the query and key position
+    projections of each layer drawn equal (N(0, pos_init²)), so that a token's score on a key at its own place
+    starts above its score elsewhere."""
+    from posealign_jax.models import unet_from_config
+
+    d = config.to_diffusers()
+    n = len(d["block_out_channels"])
+    d["down_block_types"] = ["SimpleCrossAttnDownBlock2D"] * n
+    d["up_block_types"] = ["SimpleCrossAttnUpBlock2D"] * n
+    d["attention_positions"] = True
+    net = unet_from_config(d, key=jax.random.PRNGKey(seed))
+    rng = np.random.default_rng(seed)
+
+    def tie(tree):
+        out = {}
+        for k, v in tree.items():
+            if isinstance(v, dict) or hasattr(v, "items"):
+                v = dict(v)
+                if "to_q_pos" in v:
+                    w = jnp.asarray(rng.normal(0.0, pos_init, v["to_q_pos"]["kernel"].shape), jnp.float32)
+                    v["to_q_pos"], v["to_k_pos"] = {"kernel": w}, {"kernel": w}
+                out[k] = tie(v)
+            else:
+                out[k] = v
+        return out
+
+    import flax
+
+    return dataclasses.replace(net, params=flax.core.freeze(tie(flax.core.unfreeze(net.params))))
 
 
 def _save(path: Path, tree) -> None:
@@ -90,6 +125,17 @@ def main(argv=None) -> int:
     p.add_argument("--data-seed", type=int, default=123)
     p.add_argument("--reference-fraction", type=float, default=0.5)
     p.add_argument("--ratio", type=float, default=0.5, help="the reference is noised to floor(ratio * t)")
+    p.add_argument("--scratch", action="store_true",
+                   help="train a new U-Net from random weights instead of fine-tuning the shipped one: the shipped "
+                        "config with attention at every level (32² too) and attention position terms, whose query "
+                        "and key projections start equal (--pos-init), so that attention starts local; the shipped "
+                        "T5 stays frozen")
+    p.add_argument("--pos-init", type=float, default=0.18,
+                   help="--scratch: std of the (tied) initial position projections; 0.18 gives a same-place score "
+                        "of about 3 at the 32-channel level")
+    p.add_argument("--warmup", type=int, default=0, help="linear learning-rate warm-up steps")
+    p.add_argument("--flip", action="store_true",
+                   help="mirror target and reference together with probability 1/2 (the creatures are symmetric)")
     p.add_argument("--positions", action="store_true",
                    help="switch on the U-Net's attention position terms (zero at the start) and train them too")
     p.add_argument("--pos-lr", type=float, default=1e-3, help="learning rate of the attention position terms")
@@ -104,14 +150,22 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--eval-n", type=int, default=16)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--eval-only", action="store_true",
+                   help="only write the sharing rows of the run's latest checkpoint (its EMA weights) to "
+                        "OUT/sharing_step<N>.json, while the run goes on in another process")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
-    if a.out.exists() and not a.resume:
+    if a.out.exists() and not (a.resume or a.eval_only):
         p.error(f"{a.out} exists (pass --resume to continue it)")
+    if a.eval_only:
+        return eval_checkpoint(a)
     a.out.mkdir(parents=True, exist_ok=True)
     tiny = ppriors.load("tiny")
     unet, schedule, t5, evaluator = tiny.unet, tiny.schedule, tiny.text_encoder, tiny.evaluator
-    if a.positions:
+    if a.scratch:
+        unet = scratch_unet(unet.config, a.pos_init, seed=a.data_seed)
+        (a.out / "unet_config.json").write_text(json.dumps(unet.config.to_diffusers(), indent=1))
+    elif a.positions:
         unet = with_attention_positions(unet)
     res = int(evaluator.config.resolution)
     data = _data(a, res)
@@ -133,8 +187,11 @@ def main(argv=None) -> int:
             others = [s for s in by_pose[pose] if s != sp]
             ref_sp = others[r.integers(len(others))]
             i, j, k = r.integers(n_seeds), r.integers(a.views), r.integers(n_seeds)
-            x.append(data[(sp, pose)][i, j])
-            xr.append(data[(ref_sp, pose)][k, j])
+            xi, xri = data[(sp, pose)][i, j], data[(ref_sp, pose)][k, j]
+            if a.flip and r.random() < 0.5:
+                xi, xri = xi[:, ::-1], xri[:, ::-1]
+            x.append(xi)
+            xr.append(xri)
             txt.append(states[world.SPECIES.index(sp) * ncap + r.integers(ncap)] if r.random() > 0.1 else empty)
         return jnp.asarray(np.stack(x)), jnp.asarray(np.stack(xr)), jnp.asarray(np.stack(txt)), bool(r.random() < a.reference_fraction)
 
@@ -142,7 +199,10 @@ def main(argv=None) -> int:
         return "pos" if any(getattr(k, "key", None) in ("to_q_pos", "to_k_pos") for k in path) else "rest"
 
     labels = jax.tree_util.tree_map_with_path(label, unet.params)
-    opt = optax.multi_transform({"rest": optax.adam(a.lr), "pos": optax.adam(a.pos_lr)}, labels)
+    def sched(lr):
+        return optax.linear_schedule(0.0, lr, a.warmup) if a.warmup else lr
+
+    opt = optax.multi_transform({"rest": optax.adam(sched(a.lr)), "pos": optax.adam(sched(a.pos_lr))}, labels)
     state = {"params": unet.params, "opt": opt.init(unet.params), "ema": unet.params, "step": 0}
     ckpt = a.out / "checkpoint.msgpack"
     if a.resume and ckpt.exists():
@@ -218,6 +278,36 @@ def main(argv=None) -> int:
     return 0
 
 
+def eval_checkpoint(a) -> int:
+    """The sharing rows of OUT/checkpoint.msgpack's EMA weights (the architecture of OUT/unet_config.json if any)."""
+    tiny = ppriors.load("tiny")
+    unet = tiny.unet
+    cfg = a.out / "unet_config.json"
+    if cfg.exists():
+        from posealign_jax.models import unet_from_config
+
+        unet = unet_from_config(json.loads(cfg.read_text()), key=jax.random.PRNGKey(0))
+    elif a.positions:
+        unet = with_attention_positions(unet)
+    raw = serialization.msgpack_restore((a.out / "checkpoint.msgpack").read_bytes())
+    step = int(raw["step"])
+    params = serialization.from_state_dict(unet.params, raw["ema"])
+    net = dataclasses.replace(unet, params=params)
+    res = int(tiny.evaluator.config.resolution)
+    rows = ss_rows(net, tiny.schedule, tiny.text_encoder, tiny.evaluator, res, a.eval_n, tuple(a.eval_species),
+                   tuple(a.eval_bias), a.locality)
+    (a.out / f"sharing_step{step}.json").write_text(json.dumps({"step": step, "rows": rows}, indent=1))
+    return 0
+
+
+def silhouette_iou(xs: np.ndarray, refs: np.ndarray, threshold: float = 0.8) -> float:
+    """Mean IoU of the object masks (any channel below ``threshold`` in [-1, 1]; the background is white) of sample i
+    and reference view i: how closely the samples follow the reference's layout, whatever their species."""
+    a, b = (xs < threshold).any(-1), (refs < threshold).any(-1)
+    inter, union = (a & b).sum((1, 2)), (a | b).sum((1, 2))
+    return float(np.mean(inter / np.maximum(union, 1)))
+
+
 def ss_rows(net, schedule, t5, evaluator, res, n, species=("pig", "horse", "giraffe"), biases=("none", "0", "2"), locality=None):
     """The sharing-while-sampling rows (sitting dachshund reference, DDPM 100 steps, CFG 7.5)."""
     from posealign_jax.priors import classify, prompt_for
@@ -237,7 +327,8 @@ def ss_rows(net, schedule, t5, evaluator, res, n, species=("pig", "horse", "gira
             row = {"species": sp, "sharing_bias": b, "locality": locality,
                    "species_accuracy": float(np.mean(ls.argmax(-1) == evaluator.config.species.index(sp))),
                    "pose_is_source": float(np.mean(lp.argmax(-1) == pose_i)),
-                   "poses": {q: float(np.mean(lp.argmax(-1) == j)) for j, q in enumerate(evaluator.config.poses)}}
+                   "poses": {q: float(np.mean(lp.argmax(-1) == j)) for j, q in enumerate(evaluator.config.poses)},
+                   "silhouette_iou": silhouette_iou(np.asarray(xs), np.asarray(x_ref0))}
             rows.append(row)
             print(json.dumps(row), flush=True)
     return rows
