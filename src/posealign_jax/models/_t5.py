@@ -282,15 +282,21 @@ class _Stack(nn.Module):
 
 
 class T5EncoderModule(nn.Module):
-    """transformers' ``T5EncoderModel`` as a linen module: ``(ids, mask) → last hidden states``."""
+    """transformers' ``T5EncoderModel`` as a linen module: ``(ids, mask) → last hidden states``.
+
+    ``inputs_embeds`` (B, L, d_model), as transformers' argument of that name, replaces the token embedding
+    lookup ``shared(ids)``; ``ids`` then only give the shape. Textual inversion (``guidance``) passes the lookup
+    with learned vectors at a placeholder's positions.
+    """
 
     config: T5Config
 
     @nn.compact
-    def __call__(self, ids: Int[Array, "B L"], mask: Int[Array, "B L"]) -> Float[Array, "B L D"]:
+    def __call__(self, ids: Int[Array, "B L"], mask: Int[Array, "B L"],
+                 inputs_embeds: Float[Array, "B L D"] | None = None) -> Float[Array, "B L D"]:
         c = self.config
         shared = nn.Embed(c.vocab_size, c.d_model, embedding_init=nn.initializers.normal(c.initializer_factor), name="shared")
-        x = shared(ids)
+        x = shared(ids) if inputs_embeds is None else inputs_embeds
         mask_bias = jnp.where(mask[:, None, None, :] > 0, 0.0, jnp.finfo(x.dtype).min).astype(x.dtype)
         return _Stack(c, name="encoder")(x, mask_bias)
 
@@ -308,13 +314,21 @@ class T5Encoder:
         """The linen module these parameters belong to."""
         return T5EncoderModule(self.config)
 
-    def encode(self, ids: Int[Array, "B L"], mask: Int[Array, "B L"] | None = None) -> Float[Array, "B L D"]:
-        """Last hidden states (after the final norm) for token ids and their attention mask (1 = token, 0 = pad)."""
+    def encode(self, ids: Int[Array, "B L"], mask: Int[Array, "B L"] | None = None, *,
+               inputs_embeds: Float[Array, "B L D"] | None = None) -> Float[Array, "B L D"]:
+        """Last hidden states (after the final norm) for token ids and their attention mask (1 = token, 0 = pad);
+        ``inputs_embeds`` (B, L, d_model) replaces the ids' token embeddings (:meth:`embed`) when given."""
         ids = jnp.asarray(ids)
         mask = jnp.ones_like(ids) if mask is None else jnp.asarray(mask)
         if mask.shape != ids.shape:
             raise ValueError(f"T5 encode: mask shape {mask.shape} differs from ids shape {ids.shape}")
-        return self.module.apply({"params": self.params}, ids, mask)
+        if inputs_embeds is not None and inputs_embeds.shape != (*ids.shape, self.config.d_model):
+            raise ValueError(f"T5 encode: inputs_embeds shape {inputs_embeds.shape}, expected {(*ids.shape, self.config.d_model)}")
+        return self.module.apply({"params": self.params}, ids, mask, inputs_embeds)
+
+    def embed(self, ids: Int[Array, "..."]) -> Float[Array, "... D"]:
+        """The input (token) embeddings of ``ids``: rows of ``shared``, in the parameters' dtype."""
+        return jnp.take(self.params["shared"]["embedding"], jnp.asarray(ids), axis=0)
 
     def tokenize(self, texts: Sequence[str], *, max_length: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Host-side ``(ids, mask)``, each ``(B, max_length)`` int32, as transformers' ``T5Tokenizer`` pads/truncates."""

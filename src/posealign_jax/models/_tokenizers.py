@@ -109,6 +109,11 @@ class CLIPTokenizer:
         return hash(self._digest)
 
     @property
+    def digest(self) -> str:
+        """sha256 of the vocabulary, merges, length and special tokens."""
+        return self._digest
+
+    @property
     def eos_token_id(self) -> int:
         """Id of the end-of-text token."""
         return self.vocab[self.eos_token]
@@ -202,6 +207,24 @@ class T5Tokenizer:
     def pad_token_id(self) -> int:
         """Id of ``<pad>``."""
         return int(self._sp.pad_id())
+
+    @property
+    def unk_token_id(self) -> int:
+        """Id of ``<unk>``."""
+        return int(self._sp.unk_id())
+
+    def pieces(self, text: str) -> list[int]:
+        """The SentencePiece ids of ``text``, without ``</s>``, untruncated."""
+        return [int(i) for i in self._sp.EncodeAsIds(str(text))]
+
+    def piece(self, token_id: int) -> str:
+        """The piece of one id (``"▁a"``: a word start)."""
+        return str(self._sp.IdToPiece(int(token_id)))
+
+    @property
+    def digest(self) -> str:
+        """sha256 of the SentencePiece model (the vocabulary), independent of ``max_length``."""
+        return self._digest.partition(":")[0]
 
     def __call__(self, texts: Sequence[str], *, max_length: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Ids and attention mask ``(B, L)`` int32: pieces truncated to ``L − 1``, ``</s>`` appended, ``<pad>``-padded."""
