@@ -220,14 +220,19 @@ def clip_text_embeddings(clip, prompts: Sequence[str]) -> np.ndarray:
     return np.asarray(clip_text_features(clip, list(prompts)))
 
 
-def prompt_text_embeddings(clip, prompts: Sequence[str]) -> np.ndarray:
+def prompt_text_embeddings(clip, prompts: Sequence[str], *, concepts=None) -> np.ndarray:
     """(P, D) each prompt's CLIP score target: its unit text embedding, or for a blend the weighted sum of its
-    components' (so that the score is the weighted mean of the components' scores)."""
+    components' (so that the score is the weighted mean of the components' scores). A component that names concepts
+    (``concepts``: name -> ``guidance.Concept``) has their references' image embedding instead (``guidance.clip_target``)."""
+    from .guidance import clip_target
     from .pipeline import parse_prompt
 
     blends = [parse_prompt(p) for p in prompts]
     flat = [t for b in blends for t in b.texts]
-    emb, out, i = clip_text_embeddings(clip, flat), [], 0
+    targets = [clip_target(t, concepts, clip) for t in flat]
+    words = [t for t, v in zip(flat, targets) if v is None]
+    it = iter(clip_text_embeddings(clip, words) if words else [])
+    emb, out, i = np.stack([next(it) if v is None else v for v in targets]), [], 0
     for b in blends:
         out.append(np.tensordot(np.asarray(b.weights), emb[i : i + len(b.texts)], axes=1))
         i += len(b.texts)
@@ -279,6 +284,7 @@ def compute_metrics(
     lpips=None,
     lpips_views: int = LPIPS_VIEWS,
     lpips_size: int = LPIPS_SIZE,
+    concepts=None,
 ) -> list[dict[str, Any]]:
     """Every metric of each deformed (V, 3) mesh against the source V0 (normalised frame, faces F), one dict each.
 
@@ -286,7 +292,8 @@ def compute_metrics(
     unit ``text_features`` may be given); ``evaluator`` adds the tiny world's metrics for prompts naming one of its
     species (``evaluator_views`` > 0, cameras from ``seed``); ``lpips`` (``models.LPIPS``) adds ``lpips`` between
     source and deformed renders (``lpips_views`` CLIP-score azimuths at ``lpips_size`` px). Renders of one size share
-    one buffer plan.
+    one buffer plan. ``concepts`` (name -> ``guidance.Concept``): the CLIP score of a prompt naming one is against its
+    references' image embedding (:func:`prompt_text_embeddings`).
     """
     if len(deformed) != len(prompts):
         raise ValueError(f"compute_metrics: {len(deformed)} meshes but {len(prompts)} prompts")
@@ -313,7 +320,7 @@ def compute_metrics(
               for name, (cams, lights, size) in jobs.items()}
     if "clip" in images:
         feats = [clip_image_embeddings(clip, im) for im in images["clip"]]
-        text = prompt_text_embeddings(clip, prompts) if text_features is None else np.asarray(text_features)
+        text = prompt_text_embeddings(clip, prompts, concepts=concepts) if text_features is None else np.asarray(text_features)
         for r, f, t in zip(results, feats[1:], text):
             r["clip_score"] = float(np.mean(f @ t))
             r["clip_score_source"] = float(np.mean(feats[0] @ t))

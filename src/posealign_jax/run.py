@@ -48,6 +48,13 @@ def _t_range(text: str) -> tuple[float, float]:
     return lo, hi
 
 
+def _concept(text: str) -> tuple[str, str]:
+    name, eq, path = text.partition("=")
+    if not eq or not name.strip() or not path.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: give NAME=FILE, e.g. elephant-ref=elephant.safetensors")
+    return name.strip(), path.strip()
+
+
 def _parser() -> argparse.ArgumentParser:
     p = cli.Parser(
         prog="python -m posealign_jax.run",
@@ -107,6 +114,10 @@ def _parser() -> argparse.ArgumentParser:
     add("--region-rings", type=int, default=None, metavar="N",
         help="--region: vertex rings over which the deformation fades out towards the region's border; 0 = a hard "
         "border (default: 2)")
+    add("--concept", dest="concepts", type=_concept, action="append", default=[], metavar="NAME=FILE",
+        help="a learned concept (python -m posealign_jax.invert) that <NAME> in a prompt stands for; repeatable. "
+        "Stage II reads the prompt with the concept's T5 vectors; Stage I's CLIP loss aims at the concept's "
+        "reference images' CLIP embedding instead of a text embedding")
     add("--up", default=None, metavar="AXIS", help="the --mesh file's up axis (x, y, z, -x, -y, -z), re-oriented to +y (default: y)")
     add("--devices", default=None, metavar="N|all", help="shard the prompts over N devices, or all (default: one device)")
     add("--checkpoint-every", type=int, default=25, metavar="N",
@@ -139,7 +150,7 @@ def _parser() -> argparse.ArgumentParser:
 JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "resolution",
              "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "sharing_locality", "stage1_lr", "stage2_lr",
              "regularizer_weight", "rotation_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
-             "evaluator_views", "dtype", "region", "region_rings")
+             "evaluator_views", "dtype", "region", "region_rings", "concepts")
 
 
 def job_from_args(args: argparse.Namespace) -> Job:

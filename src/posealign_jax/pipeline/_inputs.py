@@ -16,6 +16,7 @@ from typing import Any
 
 from .. import priors as tiny_priors
 from .._io import sha256
+from ..guidance import placeholders, token_count
 from ._config import RunConfig
 from ._priors import Priors, load_priors
 from ._prompts import BlendError, parse_prompt
@@ -83,7 +84,8 @@ def needs(config: RunConfig) -> tuple[bool, bool]:
 
 
 def check_prompts(prompts: Sequence[str], *, tiny: bool) -> None:
-    """Non-empty prompts; with the tiny priors, each must name one species of their world (the error lists them)."""
+    """Non-empty prompts; with the tiny priors, each must name one species of their world (the error lists them),
+    except a prompt that names a concept (``<name>``: the concept stands for what it shows)."""
     if not prompts:
         raise JobError("give at least one --prompt")
     for i, p in enumerate(prompts):
@@ -95,6 +97,8 @@ def check_prompts(prompts: Sequence[str], *, tiny: bool) -> None:
             raise JobError(f"prompt {i + 1}: {err}") from None
         if tiny:
             for text in texts:
+                if placeholders(text):
+                    continue
                 try:
                     tiny_priors.check_prompt(text)
                 except ValueError as err:
@@ -118,17 +122,20 @@ def _clip_token_count(tokenizer, text: str) -> int:
     return len(backend.encode(text).ids)
 
 
-def check_prompt_lengths(prompts: Sequence[str], priors: Priors, *, config: RunConfig, score_clip=None) -> None:
+def check_prompt_lengths(prompts: Sequence[str], priors: Priors, *, config: RunConfig, score_clip=None,
+                         concepts=None) -> None:
     """Every prompt fits the context of each text encoder that reads it (JobError saying how many tokens it has and
     which encoder's limit it passes): the diffusion model's T5 reads the prompt with ``config.prompt_suffix``, CLIP (of
-    the loss and of the CLIP score) the prompt itself. A longer prompt would be cut off silently, e.g. before its species."""
+    the loss and of the CLIP score) the prompt itself. A longer prompt would be cut off silently, e.g. before its species.
+    A placeholder counts as its concept's vectors (``concepts``); CLIP does not read a prompt that names a concept."""
     stages = [s for s in (config.stage1, config.stage2) if s is not None]
     readers = []  # (name, text suffix, token counter, limit)
     if any(s.uses_diffusion for s in stages):
         encoder = getattr(priors.text_encoder, "t5", priors.text_encoder)  # the tiny priors wrap their T5
         tok = getattr(encoder, "tokenizer", None)
         if tok is not None:
-            readers.append(("the diffusion model's T5 text encoder", config.prompt_suffix, lambda t, k=tok: _t5_token_count(k, t),
+            readers.append(("the diffusion model's T5 text encoder", config.prompt_suffix,
+                            lambda t, k=tok: (token_count(k, t, concepts or {}) if placeholders(t) else _t5_token_count(k, t)),
                             int(tok.max_length)))
     clip_toks = []
     for clip in (priors.clip if any(s.guidance == "clip" for s in stages) else None, score_clip):
@@ -136,7 +143,8 @@ def check_prompt_lengths(prompts: Sequence[str], priors: Priors, *, config: RunC
         if tok is not None and tok not in clip_toks:
             clip_toks.append(tok)
     for tok in clip_toks:
-        readers.append(("the CLIP text encoder", "", lambda t, k=tok: _clip_token_count(k, t), int(tok.max_length)))
+        readers.append(("the CLIP text encoder", "", lambda t, k=tok: 0 if placeholders(t) else _clip_token_count(k, t),
+                        int(tok.max_length)))
     for i, prompt in enumerate(prompts):
         for p in parse_prompt(prompt).texts:  # a blend's components are read one at a time
             over = []

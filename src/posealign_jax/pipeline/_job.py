@@ -38,7 +38,7 @@ import shutil
 import sys
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -90,6 +90,9 @@ class Job:
         vertex of the mesh file, or a text file of 0-based vertex indices, in the file's own vertex order; vertices
         outside it keep their source positions exactly. None = the whole mesh.
       region_rings: vertex rings over which the region's masks ramp up from its border (None: ``REGION_RINGS``, 2).
+      concepts: ``(name, file)`` pairs (or a mapping): the concept file (``python -m posealign_jax.invert``) each
+        ``<name>`` of the prompts stands for. Stage II reads such a prompt with the concept's T5 vectors, Stage I's
+        CLIP loss (and the CLIP score) aims at the concept's reference image embedding.
     """
 
     mesh: str | os.PathLike | None = None
@@ -121,9 +124,12 @@ class Job:
     dtype: str = "float32"
     region: str | os.PathLike | None = None
     region_rings: int | None = None
+    concepts: Sequence[tuple[str, str | os.PathLike]] = ()
 
     def __post_init__(self):
         object.__setattr__(self, "prompts", tuple(self.prompts))
+        pairs = self.concepts.items() if isinstance(self.concepts, Mapping) else self.concepts
+        object.__setattr__(self, "concepts", tuple((str(n), str(f)) for n, f in pairs))
         object.__setattr__(self, "model", str(self.model))
         object.__setattr__(self, "clip", str(self.clip))
 
@@ -252,6 +258,7 @@ def check_job(job: Job) -> None:
             parse_prompt(p)
         except BlendError as err:
             raise JobError(f"prompt {i + 1}: {err}") from None
+    _check_concept_names(job)
     for name in ("stage1_steps", "stage2_steps"):
         v = getattr(job, name)
         if v is not None and v < 0:
@@ -282,6 +289,51 @@ def check_job(job: Job) -> None:
         raise JobError(f"--reference-ratio {job.reference_ratio}: give a number in [0, 1]")
     if job.t_range is not None and not (len(job.t_range) == 2 and 0.0 <= job.t_range[0] <= job.t_range[1] <= 1.0):
         raise JobError(f"--t-range {job.t_range}: need 0 <= LO <= HI <= 1")
+
+
+def _check_concept_names(job: Job) -> None:
+    """The ``--concept`` names are valid and distinct, and every ``<name>`` in a prompt has one (JobError)."""
+    from ..guidance import ConceptError, check_name, placeholders
+
+    seen: dict[str, str] = {}
+    for name, path in job.concepts:
+        try:
+            check_name(name)
+        except ConceptError as err:
+            raise JobError(f"--concept {name}={path}: {err}") from None
+        if name in seen:
+            raise JobError(f"--concept {name}: given twice ({seen[name]} and {path})")
+        seen[name] = path
+    for i, p in enumerate(job.prompts):
+        try:
+            names = [n for text in parse_prompt(p).texts for n in placeholders(text)]
+        except ConceptError as err:
+            raise JobError(f"prompt {i + 1}: {err}") from None
+        for n in names:
+            if n not in seen:
+                raise JobError(f"prompt {i + 1} {p!r} uses <{n}>, but no --concept {n}=FILE is given")
+
+
+def _load_concepts(job: Job, models) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(name -> ``guidance.Concept``, their description for config.json: path, sha256, the file's own name), each
+    checked against the models it will be used with: the diffusion prior's T5, the CLIP loss's and the CLIP score's
+    CLIP (JobError naming the flag)."""
+    from .._io import sha256
+    from ..guidance import ConceptError, check_concept, load_concept
+
+    t5 = getattr(models.priors.text_encoder, "t5", models.priors.text_encoder)
+    clips = [c for c in (models.priors.clip, models.score_clip) if c is not None]
+    concepts, desc = {}, {}
+    for name, path in job.concepts:
+        try:
+            c = check_concept(load_concept(path), text_encoder=t5)
+            for clip in clips:
+                check_concept(c, clip=clip)
+        except ConceptError as err:
+            raise JobError(f"--concept {name}={path}: {err}") from None
+        concepts[name] = c
+        desc[name] = {"path": str(Path(path).resolve()), "sha256": sha256(path), "name_in_file": c.name}
+    return concepts, desc
 
 
 def _devices(spec: int | str | None):
@@ -511,9 +563,10 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
                          dtype=job.dtype)
     recommended = dict(models.tiny.recommended) if models.tiny is not None else {}
     config, origin, unused = resolve_config(job, recommended)
-    check_prompt_lengths(prompts, models.priors, config=config, score_clip=models.score_clip)
+    concepts, concepts_desc = _load_concepts(job, models)
+    check_prompt_lengths(prompts, models.priors, config=config, score_clip=models.score_clip, concepts=concepts)
     try:
-        emb = embed_prompts(models.priors, prompts, config=config)
+        emb = embed_prompts(models.priors, prompts, config=config, concepts=concepts)
     except ValueError as err:
         raise JobError(str(err)) from None
     # the prompts are embedded: the text encoder (T5-XXL: 9.5 GB in half precision) is not needed again
@@ -536,7 +589,8 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
         "models": {k: models.description[k] for k in ("diffusion", "clip")}
         | ({"dtype": job.dtype} if job.dtype != "float32" else {}),  # float32 runs keep their earlier fingerprint
         "run_config": dataclasses.asdict(config),
-    } | ({"region": region_desc} if region is not None else {})  # runs without a region keep their fingerprint
+    } | ({"region": region_desc} if region is not None else {}) | (  # runs without them keep their fingerprint
+        {"concepts": concepts_desc} if concepts else {})
     fingerprint = hashlib.sha256(json.dumps(jsonable(settings_doc), sort_keys=True).encode()).hexdigest()
     if mode == "resume" and previous.get("fingerprint") != fingerprint:
         old = previous.get("settings", {})
@@ -611,7 +665,7 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
     metric_rows = _metrics.compute_metrics(
         np.asarray(mesh.vertices), list(finals), np.asarray(mesh.faces), prompts, clip=models.score_clip,
         evaluator=None if tiny is None else tiny.evaluator, clip_views=job.score_views, evaluator_views=job.evaluator_views,
-        text_features=blended_clip_text(emb),
+        text_features=blended_clip_text(emb), concepts=concepts,
     )
     metrics, prompt_docs = [], []
     for i, (p, slug) in enumerate(zip(prompts, slugs)):
@@ -625,7 +679,7 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
                                     + ("; this invocation only (resumed)" if mode == "resume" else "")},
             "failures": stage_fail,
             "failed": bool(stage_fail),
-        })
+        } | _concepts_used(p, concepts_desc))
         prompt_docs.append({
             "tool": TOOL, "prompt": p, "slug": slug, "index": i, "run_config": "../config.json",
             "keys": {f"stage{n}": f"fold_in(fold_in(PRNGKey({config.seed}), {n}), {i})" for n in (1, 2)},
@@ -642,6 +696,14 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
         warnings.warn(f"{out / REPORT}: the report page could not be written ({type(err).__name__}: {err}); the run's "
                       "outputs are complete; pipeline.write_report(OUT) writes it again", ReportWarning, stacklevel=2)
     return JobResult(out=out, status=status, config=config, metrics=metrics, failures=failures, vertices=np.asarray(finals))
+
+
+def _concepts_used(prompt: str, concepts_desc: dict[str, Any]) -> dict[str, Any]:
+    """``{"concepts": {name: sha256}}`` of the concept files a prompt reads, or {} (metrics.json)."""
+    from ..guidance import placeholders
+
+    names = dict.fromkeys(n for text in parse_prompt(prompt).texts for n in placeholders(text))
+    return {"concepts": {n: concepts_desc[n]["sha256"] for n in names}} if names else {}
 
 
 # --- the stages --------------------------------------------------------------------------------------------------------

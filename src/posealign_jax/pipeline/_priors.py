@@ -3,14 +3,16 @@
 ``Priors`` holds the U-Net, its noise schedule, its text encoder and CLIP — the real ones
 (:func:`load_priors` from local diffusers/transformers snapshots) or the tiny ones, with the same interfaces.
 ``embed_prompts`` turns prompts into :class:`PromptEmbeddings` (leading axis P, one row per prompt): the
-diffusion model's conditional, reference and unconditional text states and CLIP's text embeddings.
+diffusion model's conditional, reference and unconditional text states and CLIP's text embeddings. A prompt that
+names a concept (``"a <elephant-ref>"``, ``guidance.Concept``) gets the T5 states with the concept's vectors at the
+placeholder and, as its CLIP target, the concept's reference image embedding instead of a text embedding.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from functools import partial
 from typing import Any
 
@@ -19,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._types import Array, Float
-from ..guidance import NoiseSchedule, clip_text_features, load_schedule
+from ..guidance import Concept, NoiseSchedule, clip_target, clip_text_features, encode_texts, load_schedule, placeholders
 from ..models import CLIP, T5Encoder, UNet, load_clip, load_t5, load_unet
 from ._config import RunConfig
 from ._prompts import blend_table
@@ -130,9 +132,22 @@ class PromptEmbeddings:
         return (self.cond, self.reference, self.uncond, self.clip_text, self.clip_base, self.weights)
 
 
-def _text_states(encoder: Any, texts: list[str]) -> np.ndarray:
+def _text_states(encoder: Any, texts: list[str], concepts: Mapping[str, Concept] | None = None) -> np.ndarray:
     if encoder is None:
         raise ValueError("embed_prompts: the diffusion guidance needs Priors.text_encoder")
+    named = [i for i, t in enumerate(texts) if placeholders(t)]
+    if named:  # texts with concepts through the T5 itself (the tiny priors wrap theirs), the others as usual
+        t5 = getattr(encoder, "t5", encoder)
+        if not isinstance(t5, T5Encoder) or t5.tokenizer is None:
+            raise ValueError("embed_prompts: a prompt with a concept needs a T5Encoder text encoder with its tokenizer")
+        rest = [i for i in range(len(texts)) if i not in set(named)]
+        with_concepts = encode_texts(t5, [texts[i] for i in named], concepts or {})
+        plain = _text_states(encoder, [texts[i] for i in rest]) if rest else None
+        out = np.empty((len(texts), *with_concepts.shape[1:]), np.float32)
+        out[named] = with_concepts
+        if plain is not None:
+            out[rest] = plain
+        return out
     if isinstance(encoder, T5Encoder):
         ids, mask = encoder.tokenize(texts)
         return np.asarray(encoder.encode(ids, mask), np.float32)
@@ -144,11 +159,17 @@ def _text_states(encoder: Any, texts: list[str]) -> np.ndarray:
     raise ValueError(f"embed_prompts: text_encoder must be a T5Encoder or a callable, got {type(encoder).__name__}")
 
 
-def embed_prompts(priors: Priors, prompts: Sequence[str], *, config: RunConfig = RunConfig()) -> PromptEmbeddings:
+def embed_prompts(priors: Priors, prompts: Sequence[str], *, config: RunConfig = RunConfig(),
+                  concepts: Mapping[str, Concept] | None = None) -> PromptEmbeddings:
     """Embed the prompts once for a run with ``config`` (only what its stages use); host side.
 
+    ``concepts``: the :class:`~posealign_jax.guidance.Concept` of each ``<name>`` the prompts use. A prompt (or blend
+    component) naming concepts is read by the T5 with their vectors at its placeholders, and its CLIP target is the
+    normalised mean of their references' CLIP image embeddings (an image-to-image CLIP loss).
+
     Raises:
-      ValueError: no prompt, an empty prompt, or a model the run needs missing from ``priors``.
+      ValueError: no prompt, an empty prompt, or a model the run needs missing from ``priors``;
+        ``guidance.ConceptError`` (a ValueError): a placeholder without a concept, or a concept of another model.
     """
     if isinstance(prompts, str) or len(prompts) == 0:
         raise ValueError("embed_prompts: give a non-empty sequence of prompts")
@@ -172,6 +193,7 @@ def embed_prompts(priors: Priors, prompts: Sequence[str], *, config: RunConfig =
         states = _text_states(
             priors.text_encoder,
             [t + config.prompt_suffix for t in flat] + [config.negative_prompt, config.base_prompt + config.prompt_suffix],
+            concepts,
         )
         if states.shape[-1] != priors.unet.config.text_dim:
             raise ValueError(
@@ -184,7 +206,12 @@ def embed_prompts(priors: Priors, prompts: Sequence[str], *, config: RunConfig =
     if any(s.guidance == "clip" for s in stages):
         if priors.clip is None:
             raise ValueError("embed_prompts: the CLIP loss needs Priors.clip")
-        feats = np.asarray(clip_text_features(priors.clip, flat + [config.base_prompt]))
+        targets = [clip_target(t, concepts, priors.clip) for t in flat]
+        words = [t for t, v in zip(flat, targets) if v is None] + [config.base_prompt]
+        feats = np.asarray(clip_text_features(priors.clip, words))
+        if any(v is not None for v in targets):  # the concepts' image embeddings in their prompts' rows
+            it = iter(feats[:-1])
+            feats = np.stack([next(it) if v is None else v for v in targets] + [feats[-1]])
         out.update(clip_text=jnp.asarray(per_prompt(feats[:-1])), clip_base=jnp.asarray(np.repeat(feats[-1:], P, 0)))
     return PromptEmbeddings(texts=texts, **out)
 
