@@ -370,3 +370,91 @@ def test_the_issues_grid_two_shards_one_killed_and_rerun_give_the_unsharded_tabl
     assert (split / "table.csv").read_bytes() == (whole / "table.csv").read_bytes()
     rows = read_rows(whole / "table.csv")
     assert len(rows) == 2 * 3 * 2 * 2 and all(r["status"] == "done" for r in rows)
+
+
+SWEEP_PROCESS = """
+import sys
+from posealign_jax import sweep
+sys.exit(sweep.main(sys.argv[1:]))
+"""
+
+
+def _free_address() -> str:
+    import socket
+
+    with socket.socket() as sock:  # a free port for the coordinator
+        sock.bind(("localhost", 0))
+        return f"localhost:{sock.getsockname()[1]}"
+
+
+def _distributed(grid: Path, out: Path, *extra: str) -> list[subprocess.CompletedProcess]:
+    """The sweep run by two processes joined by jax.distributed (2 CPU devices each)."""
+    import os
+
+    address = _free_address()
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
+    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+    procs = [subprocess.Popen([sys.executable, "-c", SWEEP_PROCESS, str(grid), "--out", str(out), "--distributed",
+                               "--coordinator", address, "--num-processes", "2", "--process-id", str(i), "--quiet", *extra],
+                              env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
+    done = []
+    for p in procs:
+        out_, err_ = p.communicate(timeout=1200)
+        done.append(subprocess.CompletedProcess(p.args, p.returncode, out_, err_))
+    return done
+
+
+@pytest.mark.slow  # two processes compiling both stages at once: a few minutes of both cores
+def test_a_sweep_over_two_distributed_processes_gives_the_single_process_table(root, tmp_path):
+    """``sweep --distributed``: two processes joined by jax.distributed shard each cell's prompts over all 4 devices;
+    process 0 alone writes DIR, and the table equals a one-process sweep's (to the sharded run's rounding). A
+    distributed sweep stopped inside a cell resumes from process 0's checkpoint in both processes."""
+    settings = {**SETTINGS, "stage2_steps": 2, "checkpoint_every": 1}
+    doc = grid_doc(meshes=["creature.obj"], seeds=[0], presets=["posealign"], prompts=["a giraffe", "a pig", "a horse"],
+                   settings=settings)
+    grid = root / "grid_distributed.toml"
+    grid.write_text(toml(doc))
+    single = tmp_path / "single"
+    assert main([grid, "--out", single, "--quiet", "--collect"]) == 0
+    out = tmp_path / "distributed"
+    first = _distributed(grid, out, "--stop-after", "3")  # stops inside Stage II (Stage I has 2 steps)
+    for p in first:
+        assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr[-3000:]
+    cell = out / "cells" / "creature__posealign__s0"
+    assert json.loads((cell / "config.json").read_text())["status"] == "stopped" and (cell / "checkpoints").is_dir()
+    second = _distributed(grid, out, "--collect")
+    for p in second:
+        assert p.returncode == 0 and "Traceback" not in p.stderr, p.stderr[-3000:]
+    ours = ["\n".join(ln for ln in p.stdout.splitlines() if not ln.startswith("[Gloo]")) for p in second]  # gloo's own
+    assert "1 cell(s): 0 run, 1 resumed, 0 finished before" in ours[0] and ours[1] == ""
+    cfg = json.loads((cell / "config.json").read_text())
+    assert cfg["status"] == "done" and cfg["resumed"] is True and cfg["options"]["devices"] == "all"
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in single.iterdir())  # process 0's files only
+    a, b = read_rows(single / "table.csv"), read_rows(out / "table.csv")
+    assert len(a) == len(b) == 3
+    for ra, rb in zip(a, b):
+        for k in pl.SWEEP_ROW_COLUMNS:
+            try:
+                x, y = float(ra[k]), float(rb[k])
+            except ValueError:
+                assert ra[k] == rb[k], (k, ra[k], rb[k])
+            else:
+                assert abs(x - y) <= 1e-3 * max(1.0, abs(x)), (k, x, y)
+    verts = [read_obj(d / "cells" / "creature__posealign__s0" / "a_pig" / "mesh.obj")[0] for d in (single, out)]
+    np.testing.assert_allclose(verts[1], verts[0], rtol=1e-4, atol=1e-5)
+
+
+def test_distributed_flags_are_checked_before_any_model_loads(root, capsys):
+    for argv, says in [
+        ([root / "grid.toml", "--out", root / "x", "--coordinator", "localhost:1"], "add --distributed"),
+        ([root / "grid.toml", "--out", root / "x", "--distributed", "--shard", "0/2"], "give one of them"),
+        ([root / "grid.toml", "--out", root / "x", "--distributed", "--coordinator", "localhost:1"], "or none"),
+        ([root / "grid.toml", "--out", root / "x", "--distributed", "--coordinator", "localhost:1", "--num-processes", "2",
+          "--process-id", "2"], "--process-id 2: give 0..1"),
+        (["--collect", root / "x", "--distributed"], "runs a grid"),
+    ]:
+        assert main(argv) == 2
+        assert says in one_error_line(capsys.readouterr().err)
+    with pytest.raises(pl.GridError, match="needs a jax.distributed run of two or more processes"):
+        pl.run_sweep(pl.load_grid(root / "grid.toml"), root / "alone", distributed=True)
+    assert not (root / "x").exists() and not (root / "alone").exists()

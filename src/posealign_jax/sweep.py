@@ -7,6 +7,9 @@ Examples::
     python -m posealign_jax.sweep experiments/grids/presets.toml --out runs/presets --shard 0/2  # one of two machines
     python -m posealign_jax.sweep experiments/grids/presets.toml --out runs/presets --shard 1/2  # the other
     python -m posealign_jax.sweep --collect runs/presets      # runs/presets/table.csv, table.md, index.html
+    # every cell spread over two machines' devices (jax.distributed; run on each, process 0 writes DIR)
+    python -m posealign_jax.sweep grid.toml --out /shared/runs --distributed --coordinator host0:1234 \
+        --num-processes 2 --process-id 0
 
 The grid file (TOML)::
 
@@ -59,6 +62,12 @@ def _parser() -> argparse.ArgumentParser:
     add("--collect", nargs="?", const=True, default=None, metavar="DIR",
         help="write DIR/table.csv, table.md and index.html from the cells finished so far: '--collect DIR' alone (or "
         "with GRID, which DIR must be the sweep of), or '--collect' after a run with GRID --out DIR")
+    add("--distributed", action="store_true",
+        help="join a jax.distributed run: every process runs this command (same grid and DIR), each cell's prompts are "
+        "sharded over every process's devices, and process 0 writes DIR (resuming needs DIR on a shared filesystem)")
+    add("--coordinator", default=None, metavar="HOST:PORT", help="--distributed: process 0's address")
+    add("--num-processes", type=int, default=None, metavar="N", help="--distributed: how many processes join")
+    add("--process-id", type=int, default=None, metavar="I", help="--distributed: this process's index, 0..N-1")
     add("--quiet", action="store_true", help="no progress bars or per-cell lines")
     add("--stop-after", type=int, default=None, help=argparse.SUPPRESS)  # testing: interrupt after N steps in all
     return p
@@ -86,14 +95,44 @@ def main(argv: list[str] | None = None, *, systems: dict | None = None) -> int:
         if args.stop_after is not None and args.stop_after < 0:
             raise cli.UsageError(f"--stop-after {args.stop_after}: give a non-negative number of steps")
         shard = parse_shard(args.shard)
+        joining = [args.coordinator, args.num_processes, args.process_id]
+        if not args.distributed and any(v is not None for v in joining):
+            raise cli.UsageError("--coordinator, --num-processes and --process-id join a distributed sweep: add --distributed")
+        if args.distributed:
+            if args.grid is None or args.out is None:
+                raise cli.UsageError("--distributed runs a grid: give GRID.toml and --out DIR")
+            if shard != (0, 1):
+                raise cli.UsageError("--shard splits the cells over independent processes and --distributed joins processes "
+                                     "in every cell: give one of them")
+            if any(v is None for v in joining) and any(v is not None for v in joining):
+                raise cli.UsageError("give all of --coordinator, --num-processes and --process-id, or none (jax.distributed "
+                                     "then finds them in the cluster's environment)")
+            if args.num_processes is not None and not 0 <= args.process_id < args.num_processes:
+                raise cli.UsageError(f"--process-id {args.process_id}: give 0..{args.num_processes - 1}")
         grid = None if args.grid is None else load_grid(args.grid)
+        writer = True
+        if args.distributed:
+            from .pipeline import initialize_distributed
+
+            kwargs = {} if args.coordinator is None else dict(
+                coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
+            try:
+                initialize_distributed(**kwargs)
+            except (RuntimeError, ValueError) as err:
+                raise cli.UsageError(f"--distributed: cannot join the run ({str(err).splitlines()[0] if str(err) else type(err).__name__})") from None
+            import jax
+
+            writer = jax.process_index() == 0
         log = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr))
         if args.out is not None:
             command = ["python", "-m", TOOL, *(sys.argv[1:] if argv is None else argv)]
             with cli.print_warnings(PROG, TrialPriorsWarning):
                 warnings.simplefilter("once", TrialPriorsWarning)  # every cell loads the bundle: say it once
                 result = run_sweep(grid, args.out, shard=shard, devices=args.devices, progress=not args.quiet, log=log,
-                                   command=command, systems=systems, stop_after=args.stop_after)
+                                   command=command, systems=systems, stop_after=args.stop_after,
+                                   distributed=args.distributed)
+            if not writer:
+                return 0  # process 0 reports and collects
             if result.stopped:
                 print(f"stopped after {args.stop_after} steps (--stop-after); run the same command again to continue",
                       file=sys.stderr)

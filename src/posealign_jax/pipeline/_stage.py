@@ -459,11 +459,21 @@ def _place(tree, dmesh: DeviceMesh):
 
 
 def _to_host(tree):
-    """Fetch a (possibly sharded, possibly multi-host) tree to host numpy arrays."""
+    """Fetch a (possibly sharded, possibly multi-host) tree to host numpy arrays.
+
+    Across processes only the leaves spread over other processes' devices are gathered: a leaf this process already
+    holds whole (a host array, a fully addressable one) is the global value as it is, where an all-gather would
+    concatenate every process's copy.
+    """
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
-        return multihost_utils.process_allgather(tree, tiled=True)
+        def one(a):
+            if isinstance(a, jax.Array) and not a.is_fully_addressable:
+                return np.asarray(multihost_utils.process_allgather(a, tiled=True))
+            return np.asarray(jax.device_get(a))
+
+        return jax.tree_util.tree_map(one, tree)
     return jax.device_get(tree)
 
 

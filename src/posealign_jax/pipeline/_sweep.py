@@ -543,7 +543,7 @@ def _claim_sweep(grid: Grid, out: Path, log) -> None:
 
 def run_sweep(grid: Grid, out_dir: str | os.PathLike, *, shard: tuple[int, int] = (0, 1), devices: int | str | None = None,
               progress: bool = False, log: Callable[[str], None] | None = None, command: Sequence[str] | None = None,
-              systems: dict | None = None, stop_after: int | None = None) -> SweepResult:
+              systems: dict | None = None, stop_after: int | None = None, distributed: bool = False) -> SweepResult:
     """Run shard ``shard`` of ``grid``'s cells into ``out_dir`` (module docstring): each cell is one :func:`run_job`
     of every prompt into ``out_dir/cells/<id>``; finished cells are skipped, partial ones resumed.
 
@@ -556,6 +556,13 @@ def run_sweep(grid: Grid, out_dir: str | os.PathLike, *, shard: tuple[int, int] 
         so that each stage compiles once per mesh (``run_job``); one is made for the call when None.
       stop_after: end after this many optimisation steps of this call's cells together, counted from each cell's
         start, as an interruption would (the cell it falls in is left "stopped", to be resumed); for tests.
+      distributed: every process of a ``jax.distributed`` run (``initialize_distributed`` first) calls this with
+        the same arguments, and each cell's prompt axis is sharded over every process's devices (``devices``
+        defaults to ``"all"``). Process 0 alone writes ``out_dir``; the others compute into a private scratch
+        folder that is removed after each cell. Which cells to skip or resume is process 0's reading of
+        ``out_dir``, broadcast to the others; resuming a cell needs ``out_dir`` on a filesystem every process
+        sees (each copies the cell's checkpoints), and a process that cannot see it stops every process with a
+        :class:`GridError` before the cell starts.
 
     Returns:
       a :class:`SweepResult`.
@@ -566,23 +573,44 @@ def run_sweep(grid: Grid, out_dir: str | os.PathLike, *, shard: tuple[int, int] 
     """
     log = log or (lambda line: None)
     cells = shard_cells(grid.cells, *shard)
+    team = _Team.join() if distributed else None
+    if team is not None:
+        if shard != (0, 1):
+            raise GridError("--shard splits the cells over independent processes and --distributed joins processes in "
+                            "every cell: give one of them")
+        devices = "all" if devices is None else devices
+        if not team.writer:
+            log = lambda line: None  # noqa: E731  (process 0 reports)
+            progress = False
     try:
         devices = _devices(devices)
     except JobError as err:
         raise GridError(str(err)) from None
     out = Path(out_dir)
-    _claim_sweep(grid, out, log)
+    if team is None:
+        _claim_sweep(grid, out, log)
+    else:  # the folder is claimed (or refused, in every process) before any process looks at a cell
+        claimed, why = True, ""
+        if team.writer:
+            try:
+                _claim_sweep(grid, out, log)
+            except GridError as err:
+                claimed, why = False, str(err)
+        team.agree(claimed, why)
     systems = {} if systems is None else systems
     ran, resumed, skipped, failed = [], [], [], []
     remaining = stop_after
     for k, cell in enumerate(cells, 1):
         folder = out / CELLS / cell.id
-        state = cell_state(folder)
+        state = cell_state(folder) if team is None or team.writer else "new"
+        if team is not None:
+            state = team.broadcast_state(state)
+            folder = team.folder_for(folder, cell.id, state)
         where = f"[{k}/{len(cells)}] {cell.id}"
         if state == "finished":
             log(f"{where}: finished, skipped")
             skipped.append(cell.id)
-            if json.loads((folder / CONFIG).read_text(encoding="utf-8")).get("status") == "failed":
+            if (team is None or team.writer) and json.loads((folder / CONFIG).read_text(encoding="utf-8")).get("status") == "failed":
                 failed.append(cell.id)
             continue
         if state == "foreign":
@@ -595,6 +623,8 @@ def run_sweep(grid: Grid, out_dir: str | os.PathLike, *, shard: tuple[int, int] 
                              systems=systems, stop_after=remaining)
         except JobError as err:
             raise JobError(f"cell {cell.id}: {err}") from None
+        if team is not None:
+            team.done(cell.id)
         (resumed if state == "partial" else ran).append(cell.id)
         if result.status == "stopped":
             return SweepResult(out=out, shard=shard, cells=tuple(c.id for c in cells), ran=tuple(ran), resumed=tuple(resumed),
@@ -606,6 +636,76 @@ def run_sweep(grid: Grid, out_dir: str | os.PathLike, *, shard: tuple[int, int] 
             remaining -= (0 if c.stage1 is None else c.stage1.steps) + c.stage2.steps
     return SweepResult(out=out, shard=shard, cells=tuple(c.id for c in cells), ran=tuple(ran), resumed=tuple(resumed),
                        skipped=tuple(skipped), failed=tuple(failed))
+
+
+_STATES = ("new", "finished", "partial", "foreign")
+
+
+class _Team:
+    """The processes of a ``jax.distributed`` sweep: process 0 writes, the others compute into scratch folders.
+
+    Every method is called by every process at the same point (each is a collective over all devices).
+    """
+
+    def __init__(self, index: int, count: int):
+        import tempfile
+
+        self.index, self.count, self.writer = index, count, index == 0
+        self.scratch = None if self.writer else Path(tempfile.mkdtemp(prefix=f"posealign-sweep-p{index}-"))
+
+    @classmethod
+    def join(cls) -> _Team:
+        import jax
+
+        if jax.process_count() < 2:
+            raise GridError("--distributed needs a jax.distributed run of two or more processes (every process calls "
+                            "pipeline.initialize_distributed first; the sweep CLI does it with --coordinator, "
+                            f"--num-processes and --process-id); this process is alone (jax.process_count() = {jax.process_count()})")
+        return cls(jax.process_index(), jax.process_count())
+
+    def agree(self, ok: bool, message: str) -> None:
+        """Raise ``GridError(message)`` in every process if any process says not ok."""
+        from jax.experimental import multihost_utils
+
+        oks = np.asarray(multihost_utils.process_allgather(np.asarray([1 if ok else 0], np.int32))).ravel()
+        if not oks.all():
+            bad = ", ".join(str(i) for i in np.flatnonzero(oks == 0))
+            raise GridError(message if not ok else f"process {bad} of the distributed sweep cannot go on (its own error "
+                            "says why); every process stops")
+
+    def broadcast_state(self, state: str) -> str:
+        from jax.experimental import multihost_utils
+
+        code = multihost_utils.broadcast_one_to_all(np.asarray(_STATES.index(state), np.int32))
+        return _STATES[int(np.asarray(code))]
+
+    def folder_for(self, folder: Path, cell_id: str, state: str) -> Path:
+        """The folder this process runs the cell in: the cell's own on process 0, a scratch copy elsewhere (holding
+        process 0's checkpoints when the cell resumes)."""
+        if self.writer:
+            self.agree(True, "")
+            return folder
+        mine = self.scratch / cell_id
+        ok, why = True, ""
+        if state == "partial":
+            import shutil
+
+            if cell_state(folder) != "partial":
+                ok, why = False, (f"cell {cell_id}: resuming it needs the sweep folder on a filesystem every process "
+                                  f"sees, and this process does not see {folder}'s checkpoints")
+            else:
+                try:
+                    shutil.copytree(folder, mine, ignore=shutil.ignore_patterns(LOCK))
+                except OSError as err:
+                    ok, why = False, f"cell {cell_id}: cannot copy {folder} ({err.strerror or err})"
+        self.agree(ok, why)
+        return mine
+
+    def done(self, cell_id: str) -> None:
+        if not self.writer:
+            import shutil
+
+            shutil.rmtree(self.scratch / cell_id, ignore_errors=True)
 
 
 # --- collecting ----------------------------------------------------------------------------------------------------------
