@@ -686,7 +686,8 @@ def initialize_distributed(**kwargs) -> None:
 
     After it, ``devices="all"`` shards the prompt axis of ``run_stage`` / ``run`` over every host's devices; each host
     builds the same inputs from the same seed, and results are gathered to every host (tested with two processes on
-    one machine: the result equals one process's unsharded run). ``run_job`` and the sweep write folders from one
-    process: across machines, split a sweep with ``--shard`` instead.
+    one machine: the result equals one process's unsharded run). ``run_job`` writes its folder from the process that
+    calls it; a job or a grid across machines is ``run_sweep(..., distributed=True)`` (``sweep --distributed``),
+    in which process 0 writes and the others compute.
     """
     jax.distributed.initialize(**kwargs)
