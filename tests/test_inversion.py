@@ -241,6 +241,13 @@ def test_run_with_a_concept_in_one_vmap_with_word_prompts_records_the_concept_fi
     assert m["concepts"] == {"elephant-ref": sha256(tiny_concept)} and "concepts" not in word
     assert m["species"] == "elephant" and 0 <= m["species_accuracy"] <= 1
     assert m["clip_score"] == pytest.approx(word["clip_score"], abs=1e-5)
+    # evaluate --run scores with the run's concept file, checked against its recorded sha256
+    from posealign_jax import evaluate
+
+    doc = files["root"] / "run_evaluation.json"
+    assert evaluate.main(["--run", str(out), "--views", "2", "--evaluator-views", "0", "--json", str(doc)]) == 0
+    scored = {r["prompt"]: r["clip_score"] for r in json.loads(doc.read_text())["results"]}
+    assert scored["a <elephant-ref>"] == pytest.approx(m["clip_score"], abs=1e-4)
 
 
 def test_bad_invert_input_is_one_line_and_exit_2(files, snapshots, tmp_path, capsys):  # noqa: F811

@@ -9,6 +9,7 @@ Public names:
 - Output: ``write_json``, ``jsonable`` (strict JSON, written atomically); ``print_warnings`` (chosen warnings as
   one ``PROG: warning:`` line).
 - Generated command lines: ``config_parser``, ``parse_config`` (one ``--field`` per dataclass field).
+- Shared flag values: ``concept_arg`` (``--concept NAME=FILE``).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from typing import Any
 
 from ._io import jsonable, write_json
 
-__all__ = ["INTERRUPTED", "USAGE_ERROR", "Parser", "UsageError", "config_parser", "jsonable", "parse_config",
+__all__ = ["INTERRUPTED", "USAGE_ERROR", "Parser", "UsageError", "concept_arg", "config_parser", "jsonable", "parse_config",
            "print_warnings", "run_main", "write_json"]
 
 #: exit status of a CLI after bad input (one line on stderr), and after Ctrl-C (128 + SIGINT).
@@ -79,6 +80,14 @@ def run_main(prog: str, body: Callable[[], int], *, errors: tuple[type[BaseExcep
             raise
         print(f"{prog}: {interrupted}", file=sys.stderr)
         return INTERRUPTED
+
+
+def concept_arg(text: str) -> tuple[str, str]:
+    """``--concept NAME=FILE`` as (name, file) (``run`` and ``evaluate``); argparse's error for anything else."""
+    name, eq, path = text.partition("=")
+    if not eq or not name.strip() or not path.strip():
+        raise argparse.ArgumentTypeError(f"{text!r}: give NAME=FILE, e.g. elephant-ref=elephant.safetensors")
+    return name.strip(), path.strip()
 
 
 # --- command lines generated from a frozen config dataclass (experiments/*.py) -----------------------------------------

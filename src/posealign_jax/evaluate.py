@@ -74,6 +74,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lpips-views", type=int, default=LPIPS_VIEWS, metavar="N",
                    help=f"CLIP-score azimuths rendered for LPIPS (default {LPIPS_VIEWS})")
     p.add_argument("--lpips-size", type=int, default=LPIPS_SIZE, metavar="PX", help=f"LPIPS render size (default {LPIPS_SIZE})")
+    p.add_argument("--concept", dest="concepts", action="append", type=cli.concept_arg, default=[], metavar="NAME=FILE",
+                   help="the concept file (python -m posealign_jax.invert) of <NAME> in a prompt, whose CLIP score is against "
+                   "its references' image embedding; repeatable (default: with --run, the run's)")
     p.add_argument("--seed", type=int, default=0, help="seed of the evaluator's cameras (default 0)")
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="also write the results as JSON to this file (default: none)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
@@ -209,9 +212,10 @@ def _run(args, source_path, mesh_paths, prompts, up, clip_spec, ev_spec) -> dict
         if root is None:
             raise UsageError(f"--evaluator {ev_spec}: not a tiny bundle folder (no MANIFEST.json); give 'tiny', a bundle folder or 'none'")
         evaluator = load_tiny_spec(ev_spec if ev_spec == "tiny" else root, what="--evaluator").evaluator
+    concepts = _concepts(args, prompts, clip)
     results = compute_metrics(np.asarray(source.vertices), deformed, np.asarray(source.faces), prompts, clip=clip,
                               evaluator=evaluator, clip_views=args.views, evaluator_views=args.evaluator_views, seed=args.seed,
-                              lpips=lpips, lpips_views=args.lpips_views, lpips_size=args.lpips_size)
+                              lpips=lpips, lpips_views=args.lpips_views, lpips_size=args.lpips_size, concepts=concepts)
     if evaluator is not None:
         # the evaluator judges only the tiny world's species: say so for prompts outside it (run would refuse them)
         from .priors import world
@@ -235,6 +239,40 @@ def _run(args, source_path, mesh_paths, prompts, up, clip_spec, ev_spec) -> dict
     if args.json is not None:
         cli.write_json(args.json, doc)
     return doc
+
+
+def _concepts(args, prompts: Sequence[str], clip) -> dict[str, Any]:
+    """The concepts the prompts name: ``--concept`` files, else (``--run``) the run's, whose sha256 must be the
+    recorded one; each checked against the scoring CLIP (UsageError)."""
+    from ._io import sha256
+    from .guidance import ConceptError, check_concept, load_concept, placeholders
+    from .pipeline import parse_prompt
+
+    given = {n: (f, None) for n, f in args.concepts}
+    if not given and args.run is not None:
+        recorded = json.loads((args.run / "config.json").read_text(encoding="utf-8")).get("settings", {}).get("concepts", {})
+        given = {n: (d["path"], d["sha256"]) for n, d in recorded.items()}
+    out = {}
+    for i, p in enumerate(prompts):
+        try:
+            names = [n for text in parse_prompt(p).texts for n in placeholders(text)]
+        except ValueError as err:
+            raise UsageError(f"prompt {i + 1}: {err}") from None
+        for n in names:
+            if n in out:
+                continue
+            if n not in given:
+                raise UsageError(f"prompt {i + 1} {p!r} uses <{n}>, but no --concept {n}=FILE is given")
+            path, digest = given[n]
+            try:
+                if digest is not None and Path(path).is_file() and sha256(path) != digest:
+                    raise ConceptError(f"{path} has changed since the run (its sha256 differs from config.json's)")
+                out[n] = load_concept(path)
+                if clip is not None:
+                    check_concept(out[n], clip=clip)
+            except ConceptError as err:
+                raise UsageError(f"--concept {n}={path}: {err}") from None
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:

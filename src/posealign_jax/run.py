@@ -48,13 +48,6 @@ def _t_range(text: str) -> tuple[float, float]:
     return lo, hi
 
 
-def _concept(text: str) -> tuple[str, str]:
-    name, eq, path = text.partition("=")
-    if not eq or not name.strip() or not path.strip():
-        raise argparse.ArgumentTypeError(f"{text!r}: give NAME=FILE, e.g. elephant-ref=elephant.safetensors")
-    return name.strip(), path.strip()
-
-
 def _parser() -> argparse.ArgumentParser:
     p = cli.Parser(
         prog="python -m posealign_jax.run",
@@ -114,7 +107,7 @@ def _parser() -> argparse.ArgumentParser:
     add("--region-rings", type=int, default=None, metavar="N",
         help="--region: vertex rings over which the deformation fades out towards the region's border; 0 = a hard "
         "border (default: 2)")
-    add("--concept", dest="concepts", type=_concept, action="append", default=[], metavar="NAME=FILE",
+    add("--concept", dest="concepts", type=cli.concept_arg, action="append", default=[], metavar="NAME=FILE",
         help="a learned concept (python -m posealign_jax.invert) that <NAME> in a prompt stands for; repeatable. "
         "Stage II reads the prompt with the concept's T5 vectors; Stage I's CLIP loss aims at the concept's "
         "reference images' CLIP embedding instead of a text embedding")

@@ -56,6 +56,7 @@ def run(
     system: PoissonSystem | None = None,
     devices=None,
     region: Region | None = None,
+    concepts=None,
 ) -> RunResult:
     """Deform ``mesh`` toward every prompt: Stage I (if configured) then Stage II, all prompts in one vmap.
 
@@ -63,8 +64,9 @@ def run(
     Stage I hit a non-finite value goes into Stage II from its last good Stage I mesh. ``region``
     (:func:`~posealign_jax.geometry.region_mask`, any preset): only it deforms, in both stages; vertices outside
     it keep their source positions exactly (``system``, when given, must be built with ``fixed=region.fixed``).
+    ``concepts`` (name -> ``guidance.Concept``): what each ``<name>`` in the prompts stands for (:func:`embed_prompts`).
     """
-    emb = prompts if isinstance(prompts, PromptEmbeddings) else embed_prompts(priors, prompts, config=config)
+    emb = prompts if isinstance(prompts, PromptEmbeddings) else embed_prompts(priors, prompts, config=config, concepts=concepts)
     if system is None:
         system = poisson_system(np.asarray(mesh.vertices, np.float64), mesh.faces, fixed=None if region is None else region.fixed)
     r1 = None
