@@ -226,6 +226,21 @@ def _run_args(files, out, *extra):
             "--evaluator-views", "2", "--quiet", *extra]
 
 
+def test_the_tiny_bundles_checked_t5_reads_a_concept_prompt(tiny, tiny_concept):
+    """The tiny priors wrap their T5 in the species check: a concept prompt goes to the T5 itself, the others through
+    the check; Stage I's target is the concept's image embedding."""
+    c = g.load_concept(tiny_concept)
+    bundle = pl.Priors.from_tiny(tiny)
+    config = pl.RunConfig(stage1=pl.Stage1Config(steps=1, views=1), stage2=pl.Stage2Config(steps=1, views=1))
+    emb = pl.embed_prompts(bundle, ["a <elephant-ref>", "a pig"], config=config, concepts={"elephant-ref": c})
+    want = g.encode_texts(tiny.text_encoder, ["a <elephant-ref>" + config.prompt_suffix], {"elephant-ref": c})[0]
+    np.testing.assert_allclose(emb.cond[0], want, atol=1e-5)
+    np.testing.assert_allclose(emb.clip_text[0], c.clip_target, atol=1e-6)
+    with pytest.raises(ValueError, match="names no species"):  # the check still guards the word prompts
+        pl.embed_prompts(bundle, ["a <elephant-ref>", "a zebra"], config=config, concepts={"elephant-ref": c})
+
+
+@pytest.mark.slow
 def test_run_with_a_concept_in_one_vmap_with_word_prompts_records_the_concept_file(files, tiny_concept):
     """The tiny bundle (its T5 wrapped by the species check): "a <elephant-ref>" beside "an elephant", zero steps. The concept's image embedding is CLIP's text embedding of "an elephant" (``tiny_concept``), so its CLIP
     score is that prompt's; its file's sha256 is in config.json and in its prompt's metrics.json."""
