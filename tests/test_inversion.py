@@ -8,7 +8,6 @@ of a world creature written as PNGs.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import jax
@@ -20,7 +19,6 @@ from PIL import Image
 from posealign_jax import guidance as g
 from posealign_jax import invert, metrics, priors
 from posealign_jax import pipeline as pl
-from posealign_jax.priors import world
 from test_pipeline import snapshots  # noqa: F401 (the module fixture: torch-written random IF + CLIP snapshots)
 from test_run_cli import build_bundle, main, one_error_line, write_uv_obj
 
