@@ -2,8 +2,9 @@
 identities, the real-snapshot path (torch-written random snapshots, checked against transformers' ``inputs_embeds``),
 ``python -m posealign_jax.invert`` and ``run --concept``, and their bad input (one line, exit 2).
 
-The tiny priors are the random bundle of ``test_run_cli`` (16², the shipped tiny vocabularies); references are renders
-of a world creature written as PNGs.
+The tiny priors are the random bundle of ``test_run_cli`` (16², the shipped tiny vocabularies); the real path is the
+random snapshots of ``test_pipeline``; references are drawn ellipses on transparent PNGs. The slow tests run the CLI job
+with a concept (zero steps, then 1 + 1 steps with a blend of it).
 """
 
 from __future__ import annotations
