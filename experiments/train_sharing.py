@@ -234,31 +234,34 @@ def main(argv=None) -> int:
         else:
             w = jnp.ones_like(per)
         high = t >= T // 2
-        # the weighted loss; the batch's plain ε-MSE and that of its high-noise half (logged)
-        return jnp.mean(w * per), (per.mean(), jnp.sum(per * high) / jnp.maximum(high.sum(), 1))
+        x0_err = per * (1 - abar[t]) / abar[t]  # the MSE of the x₀ the prediction implies: where a layout shows
+        # the weighted loss; the batch's plain ε-MSE, that of its high-noise half and the half's x₀-MSE (logged)
+        n_high = jnp.maximum(high.sum(), 1)
+        return jnp.mean(w * per), (per.mean(), jnp.sum(per * high) / n_high, jnp.sum(x0_err * high) / n_high)
 
     @partial(jax.jit, static_argnames=("use_ref",))
     def step_fn(st, x, xr, txt, key, use_ref):
-        (_, (loss, high)), g = jax.value_and_grad(loss_fn, has_aux=True)(st["params"], x, xr, txt, key, use_ref)
+        (_, (loss, high, x0h)), g = jax.value_and_grad(loss_fn, has_aux=True)(st["params"], x, xr, txt, key, use_ref)
         upd, opt_state = opt.update(g, st["opt"], st["params"])
         params = optax.apply_updates(st["params"], upd)
         ema = jax.tree_util.tree_map(lambda e, q: a.ema * e + (1 - a.ema) * q, st["ema"], params)
-        return {"params": params, "opt": opt_state, "ema": ema, "step": st["step"] + 1}, (loss, high)
+        return {"params": params, "opt": opt_state, "ema": ema, "step": st["step"] + 1}, (loss, high, x0h)
 
     t0, start = time.perf_counter(), int(state["step"])
     while int(state["step"]) < a.steps:
         s = int(state["step"])
         x, xr, txt, use_ref = batch(s)
-        state, (loss, high) = step_fn(state, x, xr, txt, jax.random.PRNGKey(s), use_ref)
-        hist.append([s, float(loss), use_ref, float(high)])
+        state, (loss, high, x0h) = step_fn(state, x, xr, txt, jax.random.PRNGKey(s), use_ref)
+        hist.append([s, float(loss), use_ref, float(high), float(x0h)])
         done = int(state["step"])
         if done % 25 == 0:
             rec = hist[-50:]
             def mean(col, ref):
-                v = [h[col] for h in rec if h[2] == ref and len(h) > 3]
+                v = [h[col] for h in rec if h[2] == ref and len(h) > col]
                 return np.mean(v) if v else float("nan")
             print(f"step {done}: loss {np.mean([h[1] for h in rec[-25:]]):.4f}; last 50, with / without the reference: "
                   f"all t {mean(1, True):.4f} / {mean(1, False):.4f}, t >= T/2 {mean(3, True):.4f} / {mean(3, False):.4f} "
+                  f"(its x0-MSE {mean(4, True):.4f} / {mean(4, False):.4f}) "
                   f"({(time.perf_counter() - t0) / (done - start):.2f} s/step)", flush=True)
         if done % a.checkpoint_every == 0 or done == a.steps:
             _save(ckpt, state)
