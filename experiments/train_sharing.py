@@ -234,10 +234,13 @@ def main(argv=None) -> int:
         else:
             w = jnp.ones_like(per)
         high = t >= T // 2
-        x0_err = per * (1 - abar[t]) / abar[t]  # the MSE of the x₀ the prediction implies: where a layout shows
-        # the weighted loss; the batch's plain ε-MSE, that of its high-noise half and the half's x₀-MSE (logged)
+        # the MSE of the x₀ the prediction implies, where a layout shows: t in [T/2, 0.9 T) (above, 1/ᾱ reaches 10⁴
+        # and a few samples would make the mean)
+        x0_err = per * (1 - abar[t]) / abar[t]
+        mid = high & (t < int(0.9 * T))
+        # the weighted loss; the batch's plain ε-MSE, that of its high-noise half and the x₀-MSE (logged)
         n_high = jnp.maximum(high.sum(), 1)
-        return jnp.mean(w * per), (per.mean(), jnp.sum(per * high) / n_high, jnp.sum(x0_err * high) / n_high)
+        return jnp.mean(w * per), (per.mean(), jnp.sum(per * high) / n_high, jnp.sum(x0_err * mid) / jnp.maximum(mid.sum(), 1))
 
     @partial(jax.jit, static_argnames=("use_ref",))
     def step_fn(st, x, xr, txt, key, use_ref):
@@ -261,7 +264,7 @@ def main(argv=None) -> int:
                 return np.mean(v) if v else float("nan")
             print(f"step {done}: loss {np.mean([h[1] for h in rec[-25:]]):.4f}; last 50, with / without the reference: "
                   f"all t {mean(1, True):.4f} / {mean(1, False):.4f}, t >= T/2 {mean(3, True):.4f} / {mean(3, False):.4f} "
-                  f"(its x0-MSE {mean(4, True):.4f} / {mean(4, False):.4f}) "
+                  f"(x0-MSE at T/2 <= t < 0.9 T {mean(4, True):.4f} / {mean(4, False):.4f}) "
                   f"({(time.perf_counter() - t0) / (done - start):.2f} s/step)", flush=True)
         if done % a.checkpoint_every == 0 or done == a.steps:
             _save(ckpt, state)
