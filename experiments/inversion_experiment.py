@@ -32,7 +32,7 @@ import numpy as np
 from PIL import Image
 
 from posealign_jax import cli, guidance as g, invert, priors, render, run
-from posealign_jax.priors import classify, ddpm_step, world
+from posealign_jax.priors import classify, ddpm_sample, world
 
 NAME = "elephant-ref"
 SUFFIX = ", a 3d rendering"
@@ -147,32 +147,10 @@ def sample_part(c: InversionExperiment, tiny, concept, out: Path) -> dict:
 
 
 def _ddpm(tiny, cond, uncond, c: InversionExperiment):
-    """``c.samples`` ancestral DDPM samples in [-1, 1] with CFG (``priors.ddpm_step`` on "leading" timesteps, as the
-    bundle's sampler), key ``c.seed + 7``: the same noise for every conditioning."""
-    sched = tiny.schedule
-    abar = jnp.asarray(sched.alphas_cumprod, jnp.float32)
-    stride = abar.shape[0] // c.sample_steps
-    ts = jnp.arange(c.sample_steps)[::-1] * stride
-    n, r = c.samples, tiny.resolution
-    texts = jnp.concatenate([jnp.broadcast_to(cond, (n, *cond.shape)), jnp.broadcast_to(uncond, (n, *uncond.shape))])
-
-    @jax.jit
-    def sample(unet, key):
-        k0, ks = jax.random.split(key)
-        x = jax.random.normal(k0, (n, r, r, 3))
-
-        def body(x, inp):
-            t, k = inp
-            a = abar[t]
-            a_prev = jnp.where(t - stride >= 0, abar[jnp.maximum(t - stride, 0)], 1.0)
-            e = unet(jnp.concatenate([x, x]), jnp.full((2 * n,), t, jnp.float32), texts)[..., :3]
-            e = e[n:] + c.cfg * (e[:n] - e[n:])
-            return ddpm_step(sched, x, e, a, a_prev, jax.random.normal(k, x.shape)), None
-
-        x, _ = jax.lax.scan(body, x, (ts, jax.random.split(ks, c.sample_steps)))
-        return x
-
-    return sample(tiny.unet, jax.random.PRNGKey(c.seed + 7))
+    """``c.samples`` ancestral DDPM samples in [-1, 1] with CFG (``priors.ddpm_sample``, the bundle's sampler), key
+    ``c.seed + 7``: the same noise for every conditioning."""
+    return ddpm_sample(tiny.unet, tiny.schedule, jnp.asarray(cond), jnp.asarray(uncond), key=jax.random.PRNGKey(c.seed + 7),
+                       n=c.samples, steps=c.sample_steps, guidance_scale=c.cfg, resolution=tiny.resolution)
 
 
 def job_part(c: InversionExperiment, out: Path, concept_file: Path, seed: int) -> dict:

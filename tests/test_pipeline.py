@@ -359,17 +359,22 @@ DISTRIBUTED_SCRIPT = SHARD_SCRIPT.replace(
 ).replace("devices=4)", 'devices="all")')
 
 
+def distributed_setup() -> tuple[str, dict[str, str]]:
+    """A free localhost port for a jax.distributed coordinator, and the environment of a process with 2 CPU devices."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("localhost", 0))
+        address = f"localhost:{sock.getsockname()[1]}"
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
+    return address, {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+
+
 @pytest.mark.slow  # two processes compiling at once: about 2 minutes of both cores
 def test_two_processes_joined_by_jax_distributed_give_the_single_process_result():
     """Two processes on localhost (2 CPU devices each) joined by ``pl.initialize_distributed``: the prompt axis sharded
     over all 4 devices gives what one process gives unsharded, and both processes hold the whole result."""
-    import socket
-
-    with socket.socket() as sock:  # a free port for the coordinator
-        sock.bind(("localhost", 0))
-        address = f"localhost:{sock.getsockname()[1]}"
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
-    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+    address, env = distributed_setup()
     procs = [subprocess.Popen([sys.executable, "-c", DISTRIBUTED_SCRIPT, str(i), address], env=env, cwd=REPO,
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
     outs = [p.communicate(timeout=900) for p in procs]

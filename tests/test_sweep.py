@@ -379,21 +379,11 @@ sys.exit(sweep.main(sys.argv[1:]))
 """
 
 
-def _free_address() -> str:
-    import socket
-
-    with socket.socket() as sock:  # a free port for the coordinator
-        sock.bind(("localhost", 0))
-        return f"localhost:{sock.getsockname()[1]}"
-
-
 def _distributed(grid: Path, out: Path, *extra: str) -> list[subprocess.CompletedProcess]:
     """The sweep run by two processes joined by jax.distributed (2 CPU devices each)."""
-    import os
+    from test_pipeline import distributed_setup
 
-    address = _free_address()
-    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()
-    env = {**os.environ, "XLA_FLAGS": flags, "JAX_PLATFORMS": "cpu"}
+    address, env = distributed_setup()
     procs = [subprocess.Popen([sys.executable, "-c", SWEEP_PROCESS, str(grid), "--out", str(out), "--distributed",
                                "--coordinator", address, "--num-processes", "2", "--process-id", str(i), "--quiet", *extra],
                               env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]

@@ -14,7 +14,7 @@ Public names, grouped:
   ``split_items``); ``data`` — seeded, resumable rendered datasets (``DatasetConfig``, ``generate``, ``load_dataset``).
 - Training and measuring (``experiments/train_*.py``, ``make_datasets.py``, ``eval_priors.py`` call these):
   ``DatasetsConfig``, ``make_datasets``; ``EvaluatorTrainConfig``, ``train_evaluator``; ``ClipTrainConfig``,
-  ``train_clip``; ``DiffusionTrainConfig``, ``train_diffusion``, ``ddpm_step``; ``EvalPriorsConfig``, ``eval_priors``,
+  ``train_clip``; ``DiffusionTrainConfig``, ``train_diffusion``, ``ddpm_step``, ``ddpm_sample``; ``EvalPriorsConfig``, ``eval_priors``,
   ``if_sample_metrics``, ``prompt_for``.
 """
 
@@ -47,7 +47,7 @@ from ._evaluator import (
 )
 from ._train_clip import ClipTrainConfig
 from ._train_clip import run as train_clip
-from ._train_diffusion import DiffusionTrainConfig, ddpm_step
+from ._train_diffusion import DiffusionTrainConfig, ddpm_sample, ddpm_step
 from ._train_diffusion import run as train_diffusion
 from ._train_evaluator import EvaluatorTrainConfig
 from ._train_evaluator import run as train_evaluator
@@ -62,7 +62,7 @@ __all__ = [
     # the world
     "data", "world",
     # training and measuring
-    "ClipTrainConfig", "DatasetsConfig", "DiffusionTrainConfig", "EvalPriorsConfig", "EvaluatorTrainConfig", "ddpm_step",
+    "ClipTrainConfig", "DatasetsConfig", "DiffusionTrainConfig", "EvalPriorsConfig", "EvaluatorTrainConfig", "ddpm_sample", "ddpm_step",
     "eval_priors", "if_sample_metrics", "make_datasets", "prompt_for", "train_clip", "train_diffusion",
     "train_evaluator",
 ]
