@@ -186,8 +186,10 @@ def main(argv=None) -> int:
             sp, pose = targets[r.integers(len(targets))]
             others = [s for s in by_pose[pose] if s != sp]
             ref_sp = others[r.integers(len(others))]
-            i, j, k = r.integers(n_seeds), r.integers(a.views), r.integers(n_seeds)
-            xi, xri = data[(sp, pose)][i, j], data[(ref_sp, pose)][k, j]
+            # the reference is individual i of its species: view j of individual i has the same camera in every
+            # species (render_set), so the pair shares its layout; another individual would be another camera
+            i, j = r.integers(n_seeds), r.integers(a.views)
+            xi, xri = data[(sp, pose)][i, j], data[(ref_sp, pose)][i, j]
             if a.flip and r.random() < 0.5:
                 xi, xri = xi[:, ::-1], xri[:, ::-1]
             x.append(xi)
