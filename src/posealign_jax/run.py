@@ -99,6 +99,11 @@ def _parser() -> argparse.ArgumentParser:
     add("--rotation-weight", type=float, default=None, metavar="W",
         help="weight of Stage II's rotation regulariser, W * mean |skew(J)|^2 over faces: it resists parts turning away "
         f"from the source's orientation and leaves stretch free (default: {_PAPER} 0 = off)")
+    for n in (1, 2):
+        add(f"--stage{n}-shrink-weight", type=float, default=None, metavar="W",
+            help=f"weight of Stage {'I' * n}'s shrink regulariser, W * mean over faces of sum_k relu(1 - s_k)^2 over the "
+            "face's principal stretches s from the source: it resists thinning (a stick) and leaves stretching free "
+            f"(default: {_PAPER} 0 = off)")
     add("--seed", type=int, default=0, help="run seed: prompt i of stage n uses fold_in(fold_in(PRNGKey(seed), n), i) (default: 0)")
     add("--region", type=Path, default=None, metavar="FILE",
         help="deform only this region of the mesh: a .npy of one weight in [0, 1] per vertex of the --mesh file, or a "
@@ -142,7 +147,7 @@ def _parser() -> argparse.ArgumentParser:
 #: flags that are Job fields of the same name (the rest: prompts' default, --out, --resume/--overwrite, --quiet).
 JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "resolution",
              "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "sharing_locality", "stage1_lr", "stage2_lr",
-             "regularizer_weight", "rotation_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
+             "regularizer_weight", "rotation_weight", "stage1_shrink_weight", "stage2_shrink_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
              "evaluator_views", "dtype", "region", "region_rings", "concepts")
 
 

@@ -50,6 +50,10 @@ class StageConfig:
       rotation_weight: weight of the rotation regulariser ``w · mean_i ‖skew(J_i)‖²_F``, ``skew(J) = (J − Jᵀ)/2``:
         each face's rotation away from the source (to first order; ``J = I`` at the source), leaving stretch free,
         so that parts may change their proportions but not their orientation, i.e. the pose (ours; 0 = off).
+      shrink_weight: weight of the shrink regulariser ``w · mean_f Σ_k relu(1 − σ_k)²`` over each face's principal
+        stretches σ from the *source* (``geometry.shrink_energy``): it resists faces being compressed, so that a
+        guide lengthens the parts that should be longer instead of thinning the body into a stick; stretching is
+        free (ours; 0 = off; either representation).
       camera: the camera distribution.
       raster: renderer settings; None = planned with ``plan_capacity`` before the loop.
     """
@@ -71,6 +75,7 @@ class StageConfig:
     regularizer: str = "none"
     regularizer_weight: float = 0.0
     rotation_weight: float = 0.0
+    shrink_weight: float = 0.0
     camera: CameraConfig = CameraConfig()
     raster: RasterSettings | None = None
 
@@ -94,7 +99,7 @@ class StageConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{type(self).__name__}.{name} must be a positive finite number, got {v!r}")
-        for name in ("directional_weight", "regularizer_weight", "rotation_weight"):
+        for name in ("directional_weight", "regularizer_weight", "rotation_weight", "shrink_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{type(self).__name__}.{name} must be a non-negative finite number, got {v!r}")

@@ -79,7 +79,8 @@ class Job:
         (lo, hi), reference noise ratio and log-bias on the reference's keys. sharing_locality: σ of the spatial
         prior on the reference's keys (``models.Sharing.locality``), in image widths.
       stage1_lr: Stage I's learning rate. stage2_lr, regularizer_weight, rotation_weight: Stage II's learning
-        rate and regulariser weights.
+        rate and regulariser weights. stage1_shrink_weight, stage2_shrink_weight: each stage's shrink regulariser
+        (``StageConfig.shrink_weight``).
       devices: shard the prompts over this many devices, or ``"all"``; None = one device.
       checkpoint_every: write OUT/checkpoints every N steps (and at each stage's end).
       picture_size, turntable_frames: pixels per view of renders.png/turntable.gif, and the GIF's frames.
@@ -115,6 +116,8 @@ class Job:
     stage2_lr: float | None = None
     regularizer_weight: float | None = None
     rotation_weight: float | None = None
+    stage1_shrink_weight: float | None = None
+    stage2_shrink_weight: float | None = None
     devices: int | str | None = None
     checkpoint_every: int = 25
     picture_size: int = 192
@@ -173,6 +176,8 @@ RECOMMENDED_SETTINGS = (
     ("stage2_lr", "stage2_learning_rate", (2,), "learning_rate", "always"),
     ("regularizer_weight", "regularizer_weight", (2,), "regularizer_weight", "regularizer"),
     ("rotation_weight", "rotation_weight", (2,), "rotation_weight", "jacobian"),
+    ("stage1_shrink_weight", "stage1_shrink_weight", (1,), "shrink_weight", "always"),
+    ("stage2_shrink_weight", "stage2_shrink_weight", (2,), "shrink_weight", "always"),
 )
 RECOMMENDED_KEYS = tuple(dict.fromkeys(row[1] for row in RECOMMENDED_SETTINGS))
 _APPLIES = {
@@ -277,6 +282,8 @@ def check_job(job: Job) -> None:
               ("stage2_lr", "--stage2-lr", positive, "a positive number"),
               ("regularizer_weight", "--regularizer-weight", non_negative, "a non-negative number"),
               ("rotation_weight", "--rotation-weight", non_negative, "a non-negative number"),
+              ("stage1_shrink_weight", "--stage1-shrink-weight", non_negative, "a non-negative number"),
+              ("stage2_shrink_weight", "--stage2-shrink-weight", non_negative, "a non-negative number"),
               ("sharing_bias", "--sharing-bias", lambda x: True, "a finite number"),
               ("sharing_locality", "--sharing-locality", positive, "a positive number"))
     for attr, flag, ok, what in checks:

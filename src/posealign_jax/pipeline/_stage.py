@@ -59,7 +59,7 @@ from jax.sharding import PartitionSpec as P
 
 from .._types import Array, Float, Int
 from ..geometry import (Mesh, PoissonSystem, Region, face_jacobians, face_normals, jacobian_rhs, laplacian_coordinates, poisson_change,
-                        poisson_system, region_change, solve_poisson)
+                        poisson_system, region_change, shrink_energy, solve_poisson)
 from ..guidance import SDSReference, clip_loss, sds
 from ..render import RasterSettings, RenderOverflowError, backgrounds, plan_capacity, render, sample_cameras
 from ._config import StageConfig
@@ -249,6 +249,8 @@ def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, 
         )
         g = out.loss / config.views
     reg = _regularizer(r, config)
+    if config.shrink_weight > 0:
+        reg = reg + config.shrink_weight * shrink_energy(shared.V0, V, shared.F)
     return config.guidance_weight * g + reg, (g, reg, overflow)
 
 
