@@ -96,6 +96,33 @@ def scratch_unet(config, pos_init: float, *, seed: int):
     return dataclasses.replace(net, params=flax.core.freeze(tie(flax.core.unfreeze(net.params))))
 
 
+def full_attention_unet(unet):
+    """``unet`` with attention at every level (the shipped U-Net has none at full resolution): every weight kept,
+    each new attention layer drawn at random with its output projection zero, so the result computes exactly what
+    ``unet`` computes until the new layers are trained."""
+    import flax
+
+    from posealign_jax.models import unet_from_config
+
+    d = unet.config.to_diffusers()
+    n = len(d["block_out_channels"])
+    d["down_block_types"] = ["SimpleCrossAttnDownBlock2D"] * n
+    d["up_block_types"] = ["SimpleCrossAttnUpBlock2D"] * n
+    fresh = unet_from_config(d, key=jax.random.PRNGKey(0))
+    old = flax.traverse_util.flatten_dict(flax.core.unfreeze(unet.params))
+    new = flax.traverse_util.flatten_dict(flax.core.unfreeze(fresh.params))
+    out = {}
+    for path, leaf in new.items():
+        if path in old:
+            assert old[path].shape == leaf.shape, path
+            out[path] = old[path]
+        else:
+            out[path] = jnp.zeros_like(leaf) if "to_out_0" in path else leaf
+    missing = set(old) - set(new)
+    assert not missing, sorted(missing)[:5]
+    return dataclasses.replace(fresh, params=flax.core.freeze(flax.traverse_util.unflatten_dict(out)))
+
+
 def _save(path: Path, tree) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_bytes(serialization.to_bytes(jax.device_get(tree)))
@@ -130,6 +157,8 @@ def main(argv=None) -> int:
                         "config with attention at every level (32² too) and attention position terms, whose query "
                         "and key projections start equal (--pos-init), so that attention starts local; the shipped "
                         "T5 stays frozen")
+    p.add_argument("--full-attention", action="store_true",
+                   help="fine-tune the shipped U-Net with attention added at every level (new layers' output zero)")
     p.add_argument("--pos-init", type=float, default=0.18,
                    help="--scratch: std of the (tied) initial position projections; 0.18 gives a same-place score "
                         "of about 3 at the 32-channel level")
@@ -141,6 +170,9 @@ def main(argv=None) -> int:
     p.add_argument("--pos-lr", type=float, default=1e-3, help="learning rate of the attention position terms")
     p.add_argument("--locality", type=float, default=None,
                    help="Sharing.locality (sigma, in image widths) in the reference branch, in training and in the sharing rows")
+    p.add_argument("--train-bias", type=float, default=0.0,
+                   help="log-bias on the reference's keys in training (Sharing.log_bias; the sampler then uses it too): "
+                   "> 0 opens the route from the reference before the attention has learned to use it")
     p.add_argument("--weighting", choices=("eps", "x0"), default="eps",
                    help="per-sample loss weight: 'eps' the plain ε-MSE; 'x0' max(1, min(1/SNR, --x0-clip)), which puts the "
                         "loss at high noise, where the layout is decided and a reference's layout helps")
@@ -150,20 +182,25 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--eval-n", type=int, default=16)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--eval-paired", action="store_true",
+                   help="only the paired x0-MSE of OUT/checkpoint.msgpack's EMA weights (paired_x0), into OUT/paired_stepN.json")
     p.add_argument("--eval-only", action="store_true",
                    help="only write the sharing rows of the run's latest checkpoint (its EMA weights) to "
                         "OUT/sharing_step<N>.json, while the run goes on in another process")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
-    if a.out.exists() and not (a.resume or a.eval_only):
+    if a.out.exists() and not (a.resume or a.eval_only or a.eval_paired):
         p.error(f"{a.out} exists (pass --resume to continue it)")
-    if a.eval_only:
+    if a.eval_only or a.eval_paired:
         return eval_checkpoint(a)
     a.out.mkdir(parents=True, exist_ok=True)
     tiny = ppriors.load("tiny")
     unet, schedule, t5, evaluator = tiny.unet, tiny.schedule, tiny.text_encoder, tiny.evaluator
     if a.scratch:
         unet = scratch_unet(unet.config, a.pos_init, seed=a.data_seed)
+        (a.out / "unet_config.json").write_text(json.dumps(unet.config.to_diffusers(), indent=1))
+    elif a.full_attention:
+        unet = full_attention_unet(unet)
         (a.out / "unet_config.json").write_text(json.dumps(unet.config.to_diffusers(), indent=1))
     elif a.positions:
         unet = with_attention_positions(unet)
@@ -227,7 +264,7 @@ def main(argv=None) -> int:
         # use_ref is static: a lax.cond between the two branches made the step 15-30x slower on XLA:CPU
         if use_ref:
             ref = Reference(x=xr_t, t=t_ref.astype(jnp.float32), text_states=txt)
-            out = net(x_t, t.astype(jnp.float32), txt, reference=ref, sharing=Sharing(locality=a.locality))
+            out = net(x_t, t.astype(jnp.float32), txt, reference=ref, sharing=Sharing(log_bias=a.train_bias, locality=a.locality))
         else:
             out = net(x_t, t.astype(jnp.float32), txt)
         per = jnp.mean((out[..., :3] - eps) ** 2, axis=(1, 2, 3))
@@ -302,10 +339,65 @@ def eval_checkpoint(a) -> int:
     params = serialization.from_state_dict(unet.params, raw["ema"])
     net = dataclasses.replace(unet, params=params)
     res = int(tiny.evaluator.config.resolution)
+    if a.eval_paired:
+        data = _data(a, res)
+        row = {"step": step, **paired_x0(net, tiny.schedule, tiny.text_encoder, data, Sharing(log_bias=a.train_bias, locality=a.locality))}
+        print(json.dumps(row), flush=True)
+        (a.out / f"paired_step{step}.json").write_text(json.dumps(row, indent=1))
+        return 0
     rows = ss_rows(net, tiny.schedule, tiny.text_encoder, tiny.evaluator, res, a.eval_n, tuple(a.eval_species),
                    tuple(a.eval_bias), a.locality)
     (a.out / f"sharing_step{step}.json").write_text(json.dumps({"step": step, "rows": rows}, indent=1))
     return 0
+
+
+def paired_x0(net, schedule, t5, data, sharing, *, n: int = 128, seed: int = 5) -> dict:
+    """The x₀-MSE (implied by the ε-prediction) on ``n`` fixed training pairs at t uniform in [T/2, 0.9 T), one
+    noise draw: without a reference, with the pair's reference (another species, same pose and camera) and with the
+    target's own render as its reference (an oracle: at t and ⌊t/2⌋ with the same noise the two images fix x₀
+    exactly, so it bounds what the reference path can carry); and the fraction of pairs the reference helps."""
+    caps = {sp: list(world.captions_for(sp)) for sp in world.SPECIES}
+    ids, mask = t5.tokenize([caps[sp][0] for sp in world.SPECIES])
+    states = np.asarray(t5.encode(ids, mask))
+    r = np.random.default_rng(seed)
+    abar = jnp.asarray(schedule.alphas_cumprod, jnp.float32)
+    T = int(schedule.num_train_timesteps)
+    by_pose = {p: [s for s in world.SPECIES if (s, p) in data] for p in world.POSES}
+    targets = sorted(data)
+    n_seeds, views = next(iter(data.values())).shape[:2]
+    x, xr, txt = [], [], []
+    for _ in range(n):
+        sp, pose = targets[r.integers(len(targets))]
+        others = [s for s in by_pose[pose] if s != sp]
+        ref_sp = others[r.integers(len(others))]
+        i, j = r.integers(n_seeds), r.integers(views)
+        x.append(data[(sp, pose)][i, j])
+        xr.append(data[(ref_sp, pose)][i, j])
+        txt.append(states[world.SPECIES.index(sp)])
+    x, xr, txt = (jnp.asarray(np.stack(v)) for v in (x, xr, txt))
+    t = jnp.asarray(r.integers(T // 2, int(0.9 * T), size=n))
+    eps = jax.random.normal(jax.random.PRNGKey(seed), x.shape)
+    a_t = abar[t][:, None, None, None]
+    x_t = jnp.sqrt(a_t) * x + jnp.sqrt(1 - a_t) * eps
+    t_ref = jnp.floor(0.5 * t).astype(jnp.int32)
+    a_r = abar[t_ref][:, None, None, None]
+
+    def x0_mse(refs):
+        out = []
+        for b in range(0, n, 16):
+            s = slice(b, b + 16)
+            if refs is None:
+                e = net(x_t[s], t[s].astype(jnp.float32), txt[s])
+            else:
+                ref = Reference(x=jnp.sqrt(a_r[s]) * refs[s] + jnp.sqrt(1 - a_r[s]) * eps[s], t=t_ref[s].astype(jnp.float32), text_states=txt[s])
+                e = net(x_t[s], t[s].astype(jnp.float32), txt[s], reference=ref, sharing=sharing)
+            out.append(e[..., :3])
+        per = jnp.mean((jnp.concatenate(out) - eps) ** 2, axis=(1, 2, 3)) * (1 - abar[t]) / abar[t]
+        return np.asarray(per)
+
+    none, other, same = x0_mse(None), x0_mse(xr), x0_mse(x)
+    return {"x0_mse_no_reference": float(none.mean()), "x0_mse_other_species": float(other.mean()),
+            "x0_mse_same_image": float(same.mean()), "fraction_helped": float(np.mean(other < none))}
 
 
 def silhouette_iou(xs: np.ndarray, refs: np.ndarray, threshold: float = 0.8) -> float:
