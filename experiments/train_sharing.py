@@ -123,6 +123,18 @@ def full_attention_unet(unet):
     return dataclasses.replace(fresh, params=flax.core.freeze(flax.traverse_util.unflatten_dict(out)))
 
 
+def draw_pair(r: np.random.Generator, data: dict):
+    """(species A, pose, A's render, the reference's render): a (species, training pose) of ``data``, another species
+    B with that pose, and view j of individual i of both. View j of individual i has the same camera in every
+    species (``render_set``), so the pair shares its layout; another individual would be another camera."""
+    sp, pose = sorted(data)[r.integers(len(data))]
+    others = [s for s in world.SPECIES if s != sp and (s, pose) in data]
+    ref_sp = others[r.integers(len(others))]
+    n_seeds, views = data[(sp, pose)].shape[:2]
+    i, j = r.integers(n_seeds), r.integers(views)
+    return sp, pose, data[(sp, pose)][i, j], data[(ref_sp, pose)][i, j]
+
+
 def _save(path: Path, tree) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_bytes(serialization.to_bytes(jax.device_get(tree)))
@@ -171,8 +183,8 @@ def main(argv=None) -> int:
     p.add_argument("--locality", type=float, default=None,
                    help="Sharing.locality (sigma, in image widths) in the reference branch, in training and in the sharing rows")
     p.add_argument("--train-bias", type=float, default=0.0,
-                   help="log-bias on the reference's keys in training (Sharing.log_bias; the sampler then uses it too): "
-                   "> 0 opens the route from the reference before the attention has learned to use it")
+                   help="log-bias on the reference's keys in training (Sharing.log_bias; --eval-paired uses it, pass it to "
+                   "--eval-bias to sample with it): > 0 opens the route from the reference before the attention has learned to use it")
     p.add_argument("--weighting", choices=("eps", "x0"), default="eps",
                    help="per-sample loss weight: 'eps' the plain ε-MSE; 'x0' max(1, min(1/SNR, --x0-clip)), which puts the "
                         "loss at high noise, where the layout is decided and a reference's layout helps")
@@ -210,23 +222,14 @@ def main(argv=None) -> int:
     ids, mask = t5.tokenize([c for sp in world.SPECIES for c in caps[sp]] + [""])
     states = np.asarray(t5.encode(ids, mask))
     ncap, empty = len(caps[world.SPECIES[0]]), states[-1]
-    by_pose = {pose: [sp for sp in world.SPECIES if (sp, pose) in data] for pose in world.POSES}
-    targets = sorted(data)
     abar = jnp.asarray(schedule.alphas_cumprod, jnp.float32)
     T = int(schedule.num_train_timesteps)
-    n_seeds = next(iter(data.values())).shape[0]
 
     def batch(step):
         r = np.random.default_rng([a.data_seed, step])
         x, xr, txt = [], [], []
         for _ in range(a.batch):
-            sp, pose = targets[r.integers(len(targets))]
-            others = [s for s in by_pose[pose] if s != sp]
-            ref_sp = others[r.integers(len(others))]
-            # the reference is individual i of its species: view j of individual i has the same camera in every
-            # species (render_set), so the pair shares its layout; another individual would be another camera
-            i, j = r.integers(n_seeds), r.integers(a.views)
-            xi, xri = data[(sp, pose)][i, j], data[(ref_sp, pose)][i, j]
+            sp, pose, xi, xri = draw_pair(r, data)
             if a.flip and r.random() < 0.5:
                 xi, xri = xi[:, ::-1], xri[:, ::-1]
             x.append(xi)
@@ -362,17 +365,11 @@ def paired_x0(net, schedule, t5, data, sharing, *, n: int = 128, seed: int = 5) 
     r = np.random.default_rng(seed)
     abar = jnp.asarray(schedule.alphas_cumprod, jnp.float32)
     T = int(schedule.num_train_timesteps)
-    by_pose = {p: [s for s in world.SPECIES if (s, p) in data] for p in world.POSES}
-    targets = sorted(data)
-    n_seeds, views = next(iter(data.values())).shape[:2]
     x, xr, txt = [], [], []
     for _ in range(n):
-        sp, pose = targets[r.integers(len(targets))]
-        others = [s for s in by_pose[pose] if s != sp]
-        ref_sp = others[r.integers(len(others))]
-        i, j = r.integers(n_seeds), r.integers(views)
-        x.append(data[(sp, pose)][i, j])
-        xr.append(data[(ref_sp, pose)][i, j])
+        sp, _, xi, xri = draw_pair(r, data)
+        x.append(xi)
+        xr.append(xri)
         txt.append(states[world.SPECIES.index(sp)])
     x, xr, txt = (jnp.asarray(np.stack(v)) for v in (x, xr, txt))
     t = jnp.asarray(r.integers(T // 2, int(0.9 * T), size=n))
