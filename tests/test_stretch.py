@@ -1,11 +1,11 @@
-"""Per-face principal stretches and the shrink regulariser (geometry._stretch), against numpy's SVD."""
+"""Per-face principal stretches and the shrink and anisotropy regularisers (geometry._stretch), against numpy's SVD."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import trimesh
 
-from posealign_jax.geometry import face_stretches, shrink_energy
+from posealign_jax.geometry import anisotropy_energy, face_stretches, shrink_energy
 
 
 def _sphere():
@@ -71,3 +71,24 @@ def test_shrink_gradient_matches_finite_differences_and_is_finite_on_collapsed_f
     flat = jnp.asarray(V0 * np.array([1.0, 1.0, 0.0]), jnp.float32)  # faces at the equator collapse to lines
     g = jax.grad(lambda v: shrink_energy(jnp.asarray(V0, jnp.float32), v, jnp.asarray(F)))(flat)
     assert np.all(np.isfinite(np.asarray(g)))
+
+
+def test_anisotropy_charges_needles_only(x64):
+    V0, F = _sphere()
+    V0j, Fj = jnp.asarray(V0), jnp.asarray(F)
+    grown = jnp.asarray(V0 * 2.5)  # uniform growth: no face is anisotropic
+    assert float(anisotropy_energy(V0j, grown, Fj, 2.0)) < 1e-12
+    mild = jnp.asarray(V0 * np.array([1.0, 1.8, 1.0]))  # lengthening below the limit: free
+    assert float(anisotropy_energy(V0j, mild, Fj, 2.0)) < 1e-12
+    needle = V0 * np.array([0.5, 4.0, 0.5])
+    sv = _svd_stretches(V0, needle, F)
+    want = np.mean(np.maximum(sv[:, 0] / sv[:, 1] - 2.0, 0.0) ** 2)
+    assert want > 1.0
+    np.testing.assert_allclose(float(anisotropy_energy(V0j, jnp.asarray(needle), Fj, 2.0)), want, rtol=1e-6)
+    f = lambda v: anisotropy_energy(V0j, v, Fj, 2.0)  # noqa: E731
+    rng = np.random.default_rng(2)
+    v = jnp.asarray(needle + 0.02 * rng.normal(size=V0.shape))
+    d = rng.normal(size=V0.shape)
+    h = 1e-6
+    fd = (float(f(v + h * d)) - float(f(v - h * d))) / (2 * h)
+    np.testing.assert_allclose(float(np.sum(np.asarray(jax.grad(f)(v)) * d)), fd, rtol=1e-4)

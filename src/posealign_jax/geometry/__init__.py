@@ -14,7 +14,8 @@ Public names, grouped:
   ``HostCholesky``, ``host_call``, ``host_columns``, ``host_columns_pure_callback``, ``FAST_HOST_CALL``.
 - Localized deformation (``_region.py``): ``Region``, ``RegionError``, ``region_mask``, ``region_change``,
   ``load_region``, ``REGION_RINGS``.
-- Principal stretches (``_stretch.py``): ``face_stretches``, ``shrink_energy`` (a regulariser against thinning).
+- Principal stretches (``_stretch.py``): ``face_stretches``, ``shrink_energy`` (a regulariser against thinning),
+  ``anisotropy_energy`` (against needles).
 - Quality metrics (``_quality.py``): ``angle_defect``, ``aspect_ratio``, ``gaussian_curvature_similarity``,
   ``mean_aspect_ratio``, ``self_intersecting_faces``, ``self_intersection_ratio``; the self-intersection test's
   broad and narrow phases ``candidate_pairs``, ``integer_shift``, ``triangles_meet``.
@@ -46,7 +47,7 @@ from ._quality import (
     self_intersecting_faces,
     self_intersection_ratio,
 )
-from ._stretch import face_stretches, shrink_energy
+from ._stretch import anisotropy_energy, face_stretches, shrink_energy
 from ._quality import _candidate_pairs as candidate_pairs
 from ._quality import _integer_shift as integer_shift
 from ._quality import _triangles_meet as triangles_meet
@@ -63,7 +64,7 @@ __all__ = [
     # localized deformation
     "REGION_RINGS", "Region", "RegionError", "load_region", "region_change", "region_mask",
     # principal stretches
-    "face_stretches", "shrink_energy",
+    "anisotropy_energy", "face_stretches", "shrink_energy",
     # quality metrics
     "angle_defect", "aspect_ratio", "gaussian_curvature_similarity", "mean_aspect_ratio", "self_intersecting_faces",
     "self_intersection_ratio", "candidate_pairs", "integer_shift", "triangles_meet",

@@ -9,7 +9,12 @@ v2 − v0]`` (3 × 2) and metric tensors ``G = EᵀE`` (2 × 2), ``σ²`` are th
 ``shrink_energy`` is ``mean_f Σ_k relu(1 − σ_k)²``: zero for any deformation that only stretches (a neck growing
 longer keeps it at zero), positive where a face's tangent plane is compressed in some direction. A shape guide that
 reaches a long thin target by thinning the whole body into a stick compresses every face across it, and pays for
-it here; lengthening the parts that should be longer costs nothing. Pure JAX, differentiable, jit-able.
+it here; lengthening the parts that should be longer costs nothing.
+
+``anisotropy_energy`` is ``mean_f relu(σ₁/σ₂ − κ)²``: zero while every face is stretched at most κ times more in one
+direction than across it. A triangle's aspect ratio grows with that ratio, so a guide that pulls a limb or a neck
+into a needle pays for it, while uniform growth and moderate lengthening are free. Pure JAX, differentiable,
+jit-able.
 """
 
 from __future__ import annotations
@@ -49,3 +54,11 @@ def shrink_energy(V0: Float[Array, "V 3"], V: Float[Array, "V 3"], F: Int[Array,
     s = face_stretches(V0, V, F)
     c = jnp.maximum(1.0 - s, 0.0)
     return jnp.mean(jnp.sum(c * c, axis=-1))
+
+
+def anisotropy_energy(V0: Float[Array, "V 3"], V: Float[Array, "V 3"], F: Int[Array, "F 3"], limit: float = 2.0) -> Float[Array, ""]:
+    """``mean_f relu(σ₁/σ₂ − limit)²`` over the faces' principal stretches from ``V0`` to ``V``: 0 while no face is
+    stretched more than ``limit`` times as much along one tangent direction as across it (``limit`` ≥ 1)."""
+    s = face_stretches(V0, V, F)
+    e = jnp.maximum(s[:, 0] / jnp.maximum(s[:, 1], 1e-6) - limit, 0.0)
+    return jnp.mean(e * e)

@@ -54,6 +54,9 @@ class StageConfig:
         stretches σ from the *source* (``geometry.shrink_energy``): it resists faces being compressed, so that a
         guide lengthens the parts that should be longer instead of thinning the body into a stick; stretching is
         free (ours; 0 = off; either representation).
+      anisotropy_weight: weight of the anisotropy regulariser ``w · mean_f relu(σ₁/σ₂ − κ)²``, κ =
+        ``anisotropy_limit`` (``geometry.anisotropy_energy``): it resists faces stretched into needles (a triangle's
+        aspect ratio grows with σ₁/σ₂), leaving uniform growth and moderate lengthening free (ours; 0 = off).
       camera: the camera distribution.
       raster: renderer settings; None = planned with ``plan_capacity`` before the loop.
     """
@@ -76,6 +79,8 @@ class StageConfig:
     regularizer_weight: float = 0.0
     rotation_weight: float = 0.0
     shrink_weight: float = 0.0
+    anisotropy_weight: float = 0.0
+    anisotropy_limit: float = 2.0
     camera: CameraConfig = CameraConfig()
     raster: RasterSettings | None = None
 
@@ -99,10 +104,12 @@ class StageConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{type(self).__name__}.{name} must be a positive finite number, got {v!r}")
-        for name in ("directional_weight", "regularizer_weight", "rotation_weight", "shrink_weight"):
+        for name in ("directional_weight", "regularizer_weight", "rotation_weight", "shrink_weight", "anisotropy_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{type(self).__name__}.{name} must be a non-negative finite number, got {v!r}")
+        if not (isinstance(self.anisotropy_limit, (int, float)) and math.isfinite(self.anisotropy_limit) and self.anisotropy_limit >= 1):
+            raise ValueError(f"{type(self).__name__}.anisotropy_limit must be a finite number >= 1, got {self.anisotropy_limit!r}")
         lo, hi = self.t_range
         if not 0.0 <= lo <= hi <= 1.0:
             raise ValueError(f"{type(self).__name__}.t_range must satisfy 0 <= lo <= hi <= 1, got {self.t_range}")

@@ -59,7 +59,7 @@ from jax.sharding import PartitionSpec as P
 
 from .._types import Array, Float, Int
 from ..geometry import (Mesh, PoissonSystem, Region, face_jacobians, face_normals, jacobian_rhs, laplacian_coordinates, poisson_change,
-                        poisson_system, region_change, shrink_energy, solve_poisson)
+                        poisson_system, region_change, shrink_energy, solve_poisson, anisotropy_energy)
 from ..guidance import SDSReference, clip_loss, sds
 from ..render import RasterSettings, RenderOverflowError, backgrounds, plan_capacity, render, sample_cameras
 from ._config import StageConfig
@@ -251,6 +251,8 @@ def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, 
     reg = _regularizer(r, config)
     if config.shrink_weight > 0:
         reg = reg + config.shrink_weight * shrink_energy(shared.V0, V, shared.F)
+    if config.anisotropy_weight > 0:
+        reg = reg + config.anisotropy_weight * anisotropy_energy(shared.V0, V, shared.F, config.anisotropy_limit)
     return config.guidance_weight * g + reg, (g, reg, overflow)
 
 
