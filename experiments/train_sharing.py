@@ -16,6 +16,7 @@ U-Net) and, unless ``--eval-n 0``, the sharing-while-sampling rows of ``sharing_
 
     taskset -c 1 .venv/bin/python experiments/train_sharing.py --steps 1000 --out experiments/_work/share1
     taskset -c 1 .venv/bin/python experiments/train_sharing.py --steps 2000 --out experiments/_work/share1 --resume
+    .venv/bin/python experiments/train_sharing.py --out experiments/_work/share1 --snapshot experiments/_work/share1_now
 """
 
 from __future__ import annotations
@@ -43,16 +44,17 @@ import sharing_sampling as ss  # noqa: E402
 from posealign_jax.priors import world
 
 
-def render_set(seeds: int, views: int, res: int, key):
-    """{(species, pose): (seeds, views, r, r, 3)} renders in [-1, 1] of PRIOR_TRAIN individuals in their training
-    poses; view j of seed i uses the same camera for every species (so that pairs share cameras)."""
+def render_set(seeds: int, views: int, res: int, key, *, seed_start: int = world.PRIOR_TRAIN.seed_start):
+    """{(species, pose): (seeds, views, r, r, 3)} renders in [-1, 1] of the individuals ``seed_start + i`` (default:
+    PRIOR_TRAIN's) in PRIOR_TRAIN's poses; view j of seed i uses the same camera for every species (so that pairs
+    share cameras)."""
     out = {}
     cams_of = [render.sample_cameras(jax.random.fold_in(key, i), views) for i in range(seeds)]
     for sp in world.SPECIES:
         for pose in world.PRIOR_TRAIN.poses_of(sp):
             imgs = []
             for i in range(seeds):
-                m = world.make_creature(sp, pose, seed=world.PRIOR_TRAIN.seed_start + i, target_faces=2500)
+                m = world.make_creature(sp, pose, seed=seed_start + i, target_faces=2500)
                 V, F = jnp.asarray(m.vertices, jnp.float32), jnp.asarray(m.faces, jnp.int32)
                 cams, lights = cams_of[i]
                 st = render.plan_capacity(V, F, cams, resolution=res, headroom=2.0)
@@ -141,13 +143,20 @@ def _save(path: Path, tree) -> None:
     os.replace(tmp, path)
 
 
-def _data(a, res):
-    path = a.out / "data.npz"
+#: the held-out individuals of ``--held-out`` (past the sitting dachshund, seed 900000, of the sampling test)
+HELD_OUT_START = world.HELD_OUT.seed_start + 16
+
+
+def _data(a, res, *, held_out: bool = False):
+    path = a.out / ("data_held_out.npz" if held_out else "data.npz")
     if path.exists():
         z = np.load(path)
         return {tuple(k.split("|")): z[k] for k in z.files}
     t0 = time.perf_counter()
-    data = render_set(a.seeds, a.views, res, jax.random.PRNGKey(a.data_seed))
+    if held_out:  # 2 individuals never trained on, other cameras
+        data = render_set(2, a.views, res, jax.random.PRNGKey(a.data_seed + 1), seed_start=HELD_OUT_START)
+    else:
+        data = render_set(a.seeds, a.views, res, jax.random.PRNGKey(a.data_seed))
     np.savez(path, **{f"{sp}|{pose}": v for (sp, pose), v in data.items()})
     print(f"rendered {sum(v.shape[0] * v.shape[1] for v in data.values())} images in {time.perf_counter() - t0:.0f} s", flush=True)
     return data
@@ -194,15 +203,29 @@ def main(argv=None) -> int:
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--eval-n", type=int, default=16)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--held-out", action="store_true",
+                   help="with --eval-paired: pairs of 2 held-out individuals (HELD_OUT seeds from 900016, other cameras; "
+                        "rendered once to OUT/data_held_out.npz) instead of the training pairs")
     p.add_argument("--eval-paired", action="store_true",
                    help="only the paired x0-MSE of OUT/checkpoint.msgpack's EMA weights (paired_x0), into OUT/paired_stepN.json")
     p.add_argument("--eval-only", action="store_true",
                    help="only write the sharing rows of the run's latest checkpoint (its EMA weights) to "
                         "OUT/sharing_step<N>.json, while the run goes on in another process")
+    p.add_argument("--snapshot", type=Path, default=None, metavar="DIR",
+                   help="only write a bundle folder DIR (new) with the EMA weights of the run's latest checkpoint, for "
+                        "python -m posealign_jax.run --model DIR, while the run goes on in another process")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
-    if a.out.exists() and not (a.resume or a.eval_only or a.eval_paired):
+    if a.out.exists() and not (a.resume or a.eval_only or a.eval_paired or a.snapshot):
         p.error(f"{a.out} exists (pass --resume to continue it)")
+    if a.snapshot is not None:
+        if a.snapshot.exists():
+            p.error(f"{a.snapshot} exists")
+        raw = serialization.msgpack_restore((a.out / "checkpoint.msgpack").read_bytes())
+        params = a.out / f"ema_step{int(raw['step'])}.msgpack"
+        params.write_bytes(serialization.msgpack_serialize(raw["ema"]))
+        return probe_bundle.main(["--params", str(params), "--out", str(a.snapshot),
+                                  "--note", f"train_sharing.py --snapshot of {a.out} at step {int(raw['step'])} (EMA)"])
     if a.eval_only or a.eval_paired:
         return eval_checkpoint(a)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -343,10 +366,11 @@ def eval_checkpoint(a) -> int:
     net = dataclasses.replace(unet, params=params)
     res = int(tiny.evaluator.config.resolution)
     if a.eval_paired:
-        data = _data(a, res)
-        row = {"step": step, **paired_x0(net, tiny.schedule, tiny.text_encoder, data, Sharing(log_bias=a.train_bias, locality=a.locality))}
+        data = _data(a, res, held_out=a.held_out)
+        row = {"step": step, "pairs": "held_out" if a.held_out else "training",
+               **paired_x0(net, tiny.schedule, tiny.text_encoder, data, Sharing(log_bias=a.train_bias, locality=a.locality))}
         print(json.dumps(row), flush=True)
-        (a.out / f"paired_step{step}.json").write_text(json.dumps(row, indent=1))
+        (a.out / f"paired{'_held_out' if a.held_out else ''}_step{step}.json").write_text(json.dumps(row, indent=1))
         return 0
     rows = ss_rows(net, tiny.schedule, tiny.text_encoder, tiny.evaluator, res, a.eval_n, tuple(a.eval_species),
                    tuple(a.eval_bias), a.locality)
