@@ -51,7 +51,7 @@ def make_sampler(unet, schedule, *, steps: int, ratio: float, locality: float | 
     ts = jnp.arange(steps - 1, -1, -1) * stride
 
     @partial(jax.jit, static_argnames=("use_ref",))
-    def sample(noise, x_ref0, cond, uncond, cfg, log_bias, use_ref, key):
+    def sample(noise, x_ref0, cond, uncond, cfg, log_bias, use_ref, key, ref_scale=0.0):
         n = noise.shape[0]
         texts = jnp.concatenate([jnp.broadcast_to(cond, (n, *cond.shape)), jnp.broadcast_to(uncond, (n, *cond.shape))])
 
@@ -66,9 +66,18 @@ def make_sampler(unet, schedule, *, steps: int, ratio: float, locality: float | 
             ref = Reference(x=jnp.concatenate([ref_x, ref_x]), t=jnp.full((2 * n,), t_ref, jnp.float32), text_states=texts)
             xx = jnp.concatenate([x, x])
             # use_ref is static: a lax.cond between the branches is many times slower on XLA:CPU
-            out = unet(xx, t2, texts, reference=ref, sharing=Sharing(log_bias=log_bias, locality=locality)) if use_ref else unet(xx, t2, texts)
-            e = out[..., :3]
-            e = e[n:] + cfg * (e[:n] - e[n:])
+            share = Sharing(log_bias=log_bias, locality=locality)
+            if use_ref == "dual":
+                # two guidance scales: the text's over the unconditional, the reference's over the text alone
+                # (e_u + cfg (e_c - e_u) + ref_scale (e_c,ref - e_c)), so that the reference's effect is amplified
+                # instead of cancelling between the CFG halves
+                e = unet(xx, t2, texts)[..., :3]
+                e_cr = unet(x, t2[:n], texts[:n], reference=Reference(x=ref_x, t=ref.t[:n], text_states=texts[:n]), sharing=share)[..., :3]
+                e = e[n:] + cfg * (e[:n] - e[n:]) + ref_scale * (e_cr - e[:n])
+            else:
+                out = unet(xx, t2, texts, reference=ref, sharing=share) if use_ref else unet(xx, t2, texts)
+                e = out[..., :3]
+                e = e[n:] + cfg * (e[:n] - e[n:])
             return ddpm_step(schedule, x, e, a, a_prev, jax.random.normal(k, x.shape)), None
 
         x, _ = jax.lax.scan(body, noise, (ts, jax.random.split(key, steps)))

@@ -125,16 +125,18 @@ def full_attention_unet(unet):
     return dataclasses.replace(fresh, params=flax.core.freeze(flax.traverse_util.unflatten_dict(out)))
 
 
-def draw_pair(r: np.random.Generator, data: dict):
+def draw_pair(r: np.random.Generator, data: dict, *, with_index: bool = False):
     """(species A, pose, A's render, the reference's render): a (species, training pose) of ``data``, another species
     B with that pose, and view j of individual i of both. View j of individual i has the same camera in every
-    species (``render_set``), so the pair shares its layout; another individual would be another camera."""
+    species and pose (``render_set``), so the pair shares its layout; another individual would be another camera.
+    ``with_index`` also returns (i, j)."""
     sp, pose = sorted(data)[r.integers(len(data))]
     others = [s for s in world.SPECIES if s != sp and (s, pose) in data]
     ref_sp = others[r.integers(len(others))]
     n_seeds, views = data[(sp, pose)].shape[:2]
     i, j = r.integers(n_seeds), r.integers(views)
-    return sp, pose, data[(sp, pose)][i, j], data[(ref_sp, pose)][i, j]
+    pair = (sp, pose, data[(sp, pose)][i, j], data[(ref_sp, pose)][i, j])
+    return pair + (i, j) if with_index else pair
 
 
 def _save(path: Path, tree) -> None:
@@ -202,6 +204,7 @@ def main(argv=None) -> int:
     p.add_argument("--eval-bias", nargs="+", default=["none", "0", "2"])
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--eval-n", type=int, default=16)
+    p.add_argument("--eval-cfg", type=float, default=7.5, help="CFG scale of the sharing-while-sampling rows")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--held-out", action="store_true",
                    help="with --eval-paired: pairs of 2 held-out individuals (HELD_OUT seeds from 900016, other cameras; "
@@ -373,8 +376,8 @@ def eval_checkpoint(a) -> int:
         (a.out / f"paired{'_held_out' if a.held_out else ''}_step{step}.json").write_text(json.dumps(row, indent=1))
         return 0
     rows = ss_rows(net, tiny.schedule, tiny.text_encoder, tiny.evaluator, res, a.eval_n, tuple(a.eval_species),
-                   tuple(a.eval_bias), a.locality)
-    (a.out / f"sharing_step{step}.json").write_text(json.dumps({"step": step, "rows": rows}, indent=1))
+                   tuple(a.eval_bias), a.locality, cfg=a.eval_cfg)
+    (a.out / f"sharing_step{step}{'' if a.eval_cfg == 7.5 else f'_cfg{a.eval_cfg:g}'}.json").write_text(json.dumps({"step": step, "rows": rows}, indent=1))
     return 0
 
 
@@ -382,20 +385,26 @@ def paired_x0(net, schedule, t5, data, sharing, *, n: int = 128, seed: int = 5) 
     """The x₀-MSE (implied by the ε-prediction) on ``n`` fixed training pairs at t uniform in [T/2, 0.9 T), one
     noise draw: without a reference, with the pair's reference (another species, same pose and camera) and with the
     target's own render as its reference (an oracle: at t and ⌊t/2⌋ with the same noise the two images fix x₀
-    exactly, so it bounds what the reference path can carry); and the fraction of pairs the reference helps."""
+    exactly, so it bounds what the reference path can carry); with a render from the same camera of another species
+    in *another* pose (the framing without the pose: its excess over the pair's reference is what the pose is worth);
+    and the fractions of pairs the reference helps and where the right pose beats the wrong one."""
     caps = {sp: list(world.captions_for(sp)) for sp in world.SPECIES}
     ids, mask = t5.tokenize([caps[sp][0] for sp in world.SPECIES])
     states = np.asarray(t5.encode(ids, mask))
     r = np.random.default_rng(seed)
     abar = jnp.asarray(schedule.alphas_cumprod, jnp.float32)
     T = int(schedule.num_train_timesteps)
-    x, xr, txt = [], [], []
+    x, xr, xp, txt = [], [], [], []
+    r_pose = np.random.default_rng(seed + 1)  # its own stream: the other draws are those of earlier rows
     for _ in range(n):
-        sp, _, xi, xri = draw_pair(r, data)
+        sp, pose, xi, xri, i, j = draw_pair(r, data, with_index=True)
         x.append(xi)
         xr.append(xri)
         txt.append(states[world.SPECIES.index(sp)])
-    x, xr, txt = (jnp.asarray(np.stack(v)) for v in (x, xr, txt))
+        # the same camera (view j of individual i), another species in another pose
+        alts = sorted(k for k in data if k[0] != sp and k[1] != pose)
+        xp.append(data[alts[r_pose.integers(len(alts))]][i, j])
+    x, xr, xp, txt = (jnp.asarray(np.stack(v)) for v in (x, xr, xp, txt))
     t = jnp.asarray(r.integers(T // 2, int(0.9 * T), size=n))
     eps = jax.random.normal(jax.random.PRNGKey(seed), x.shape)
     a_t = abar[t][:, None, None, None]
@@ -416,9 +425,10 @@ def paired_x0(net, schedule, t5, data, sharing, *, n: int = 128, seed: int = 5) 
         per = jnp.mean((jnp.concatenate(out) - eps) ** 2, axis=(1, 2, 3)) * (1 - abar[t]) / abar[t]
         return np.asarray(per)
 
-    none, other, same = x0_mse(None), x0_mse(xr), x0_mse(x)
+    none, other, same, other_pose = x0_mse(None), x0_mse(xr), x0_mse(x), x0_mse(xp)
     return {"x0_mse_no_reference": float(none.mean()), "x0_mse_other_species": float(other.mean()),
-            "x0_mse_same_image": float(same.mean()), "fraction_helped": float(np.mean(other < none))}
+            "x0_mse_same_image": float(same.mean()), "x0_mse_other_pose": float(other_pose.mean()),
+            "fraction_helped": float(np.mean(other < none)), "fraction_pose_matters": float(np.mean(other < other_pose))}
 
 
 def silhouette_iou(xs: np.ndarray, refs: np.ndarray, threshold: float = 0.8) -> float:
@@ -429,8 +439,9 @@ def silhouette_iou(xs: np.ndarray, refs: np.ndarray, threshold: float = 0.8) -> 
     return float(np.mean(inter / np.maximum(union, 1)))
 
 
-def ss_rows(net, schedule, t5, evaluator, res, n, species=("pig", "horse", "giraffe"), biases=("none", "0", "2"), locality=None):
-    """The sharing-while-sampling rows (sitting dachshund reference, DDPM 100 steps, CFG 7.5)."""
+def ss_rows(net, schedule, t5, evaluator, res, n, species=("pig", "horse", "giraffe"), biases=("none", "0", "2"), locality=None,
+            cfg: float = 7.5):
+    """The sharing-while-sampling rows (sitting dachshund reference, DDPM 100 steps, CFG ``cfg``)."""
     from posealign_jax.priors import classify, prompt_for
 
     x_ref0 = jnp.asarray(ss.source_views("dachshund", "sitting", n, seed=1, resolution=res))
@@ -442,10 +453,13 @@ def ss_rows(net, schedule, t5, evaluator, res, n, species=("pig", "horse", "gira
     rows = []
     for si, sp in enumerate(species):
         for b in biases:
-            use = b != "none"
-            xs = sample(noise, x_ref0, st[si], st[-1], jnp.float32(7.5), jnp.float32(float(b) if use else 0.0), use, jax.random.PRNGKey(7))
+            # "none", a log-bias, or "dual:B:S" (the log-bias B with a reference guidance scale S, ss.make_sampler)
+            use = "dual" if b.startswith("dual:") else b != "none"
+            bias, ref_scale = (float(b.split(":")[1]), float(b.split(":")[2])) if use == "dual" else (float(b) if use else 0.0, 0.0)
+            xs = sample(noise, x_ref0, st[si], st[-1], jnp.float32(cfg), jnp.float32(bias), use, jax.random.PRNGKey(7),
+                        jnp.float32(ref_scale))
             ls, lp = classify(evaluator, (np.asarray(xs) + 1) / 2)
-            row = {"species": sp, "sharing_bias": b, "locality": locality,
+            row = {"species": sp, "sharing_bias": b, "locality": locality, "cfg": cfg,
                    "species_accuracy": float(np.mean(ls.argmax(-1) == evaluator.config.species.index(sp))),
                    "pose_is_source": float(np.mean(lp.argmax(-1) == pose_i)),
                    "poses": {q: float(np.mean(lp.argmax(-1) == j)) for j, q in enumerate(evaluator.config.poses)},
