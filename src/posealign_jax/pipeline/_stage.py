@@ -58,8 +58,8 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .._types import Array, Float, Int
-from ..geometry import (Mesh, PoissonSystem, Region, face_jacobians, face_normals, jacobian_rhs, laplacian_coordinates, poisson_change,
-                        poisson_system, region_change, shrink_energy, solve_poisson, anisotropy_energy)
+from ..geometry import (Mesh, PoissonSystem, Region, anisotropy_energy, face_jacobians, face_normals, jacobian_rhs, laplacian_coordinates, poisson_change,
+                        poisson_system, region_change, shrink_energy, solve_poisson)
 from ..guidance import SDSReference, clip_loss, sds
 from ..render import RasterSettings, RenderOverflowError, backgrounds, plan_capacity, render, sample_cameras
 from ._config import StageConfig
