@@ -210,7 +210,8 @@ def main(argv=None) -> int:
                    help="with --eval-paired: pairs of 2 held-out individuals (HELD_OUT seeds from 900016, other cameras; "
                         "rendered once to OUT/data_held_out.npz) instead of the training pairs")
     p.add_argument("--eval-paired", action="store_true",
-                   help="only the paired x0-MSE of OUT/checkpoint.msgpack's EMA weights (paired_x0), into OUT/paired_stepN.json")
+                   help="only the paired x0-MSE of OUT/checkpoint.msgpack's EMA weights (paired_x0), into OUT/paired_stepN.json "
+                        "(OUT/paired_held_out_stepN.json with --held-out)")
     p.add_argument("--eval-only", action="store_true",
                    help="only write the sharing rows of the run's latest checkpoint (its EMA weights) to "
                         "OUT/sharing_step<N>.json, while the run goes on in another process")
@@ -382,7 +383,7 @@ def eval_checkpoint(a) -> int:
 
 
 def paired_x0(net, schedule, t5, data, sharing, *, n: int = 128, seed: int = 5) -> dict:
-    """The x₀-MSE (implied by the ε-prediction) on ``n`` fixed training pairs at t uniform in [T/2, 0.9 T), one
+    """The x₀-MSE (implied by the ε-prediction) on ``n`` fixed pairs of ``data`` at t uniform in [T/2, 0.9 T), one
     noise draw: without a reference, with the pair's reference (another species, same pose and camera) and with the
     target's own render as its reference (an oracle: at t and ⌊t/2⌋ with the same noise the two images fix x₀
     exactly, so it bounds what the reference path can carry); with a render from the same camera of another species
