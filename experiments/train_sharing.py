@@ -201,7 +201,8 @@ def main(argv=None) -> int:
                         "loss at high noise, where the layout is decided and a reference's layout helps")
     p.add_argument("--x0-clip", type=float, default=10.0)
     p.add_argument("--eval-species", nargs="+", default=["pig", "horse", "giraffe"])
-    p.add_argument("--eval-bias", nargs="+", default=["none", "0", "2"])
+    p.add_argument("--eval-bias", nargs="+", default=["none", "0", "2"],
+                   help="sharing rows: 'none', a log-bias B, or 'dual:B:S' (log-bias B with a reference guidance scale S)")
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--eval-n", type=int, default=16)
     p.add_argument("--eval-cfg", type=float, default=7.5, help="CFG scale of the sharing-while-sampling rows")
@@ -225,6 +226,8 @@ def main(argv=None) -> int:
     if a.snapshot is not None:
         if a.snapshot.exists():
             p.error(f"{a.snapshot} exists")
+        if not (a.out / "checkpoint.msgpack").exists():
+            p.error(f"{a.out / 'checkpoint.msgpack'} does not exist: --snapshot needs a run's checkpoint")
         raw = serialization.msgpack_restore((a.out / "checkpoint.msgpack").read_bytes())
         params = a.out / f"ema_step{int(raw['step'])}.msgpack"
         params.write_bytes(serialization.msgpack_serialize(raw["ema"]))
