@@ -204,6 +204,41 @@ def test_blended_sds_is_the_weighted_sum_of_the_components_conditional_predictio
         sds(fake, schedule, x, key=key, cond=conds, uncond=uncond, cond_weights=w[:2])
 
 
+@pytest.mark.parametrize("blend", [False, True])
+def test_reference_scale_guides_over_the_prompt_alone(setup, blend):
+    """ε̂ = ε_u + s(ε_c − ε_u) + r(ε_c,ref − ε_c) with unshared ε_u, ε_c; r = 0 is plain SDS."""
+    schedule, x, x0, cond, uncond, base = setup
+    rng = np.random.default_rng(11)
+    fake, s, r, key = FakeEps(jnp.float32(0.4)), 7.5, 3.0, jax.random.PRNGKey(8)
+    if blend:
+        conds, w = np.stack([cond, rng.normal(size=cond.shape).astype(np.float32)]), np.array([0.25, 0.75], np.float32)
+        ref_cond, flat = np.stack([base, base]), np.tensordot(w, conds, 1)
+    else:
+        conds, w, ref_cond, flat = cond, None, base, cond
+
+    def run(scale):
+        ref = SDSReference(x0=x0, cond=ref_cond, uncond=uncond, scale=scale)
+        return jax.jit(lambda x: sds(fake, schedule, x, key=key, cond=conds, uncond=uncond, cond_weights=w, guidance_scale=s,
+                                     reference=ref))(x)
+
+    out = run(r)
+    plain = _fake_expected(0.4, x, out, schedule, flat, uncond, s)
+    abar = np.asarray(schedule.alphas_cumprod)[np.asarray(out.t)][:, None, None, None]
+    abar_r = np.asarray(schedule.alphas_cumprod)[np.asarray(out.t_ref)][:, None, None, None]
+    x0_ref = np.sqrt(abar_r) * x0 + np.sqrt(1 - abar_r) * np.asarray(out.noise)
+    shared_minus_plain = 0.3 * x0_ref + 0.7 * np.asarray(out.t_ref, np.float32)[:, None, None, None] / 1000.0
+    np.testing.assert_allclose(np.asarray(out.grad), plain + (1 - abar) * r * shared_minus_plain, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(out.t_ref), np.floor(0.5 * np.asarray(out.t)).astype(np.int32))
+    zero = run(0.0)
+    np.testing.assert_allclose(np.asarray(zero.grad), _fake_expected(0.4, x, zero, schedule, flat, uncond, s), rtol=1e-5, atol=1e-5)
+    # the paper's form differs: there both halves share, and the reference's term cancels in ε_c − ε_u
+    paper = run(None)
+    assert float(np.abs(np.asarray(paper.grad) - np.asarray(out.grad)).max()) > 1e-3
+    for bad in (-1.0, float("inf")):
+        with pytest.raises(ValueError, match="scale"):
+            SDSReference(x0=x0, cond=ref_cond, uncond=uncond, scale=bad)
+
+
 # --- the same checks with the real (tiny, random) IF U-Net ---------------------------------------------------------
 
 TINY_UNET = {
@@ -226,9 +261,9 @@ def unet_case():
     cond, uncond = (rng.normal(size=(4, 12)).astype(np.float32) for _ in range(2))
     schedule = schedule_from_config(SCHEDULER_CONFIGS[0])
 
-    @partial(jax.jit, static_argnames="plain")
-    def run(unet, x, log_bias, plain):
-        ref = None if plain else SDSReference(x0=x0, cond=cond, uncond=uncond, ratio=0.5)
+    @partial(jax.jit, static_argnames=("plain", "scale"))
+    def run(unet, x, log_bias, plain, scale=None):
+        ref = None if plain else SDSReference(x0=x0, cond=cond, uncond=uncond, ratio=0.5, scale=scale)
         def loss(params, x):
             u = dataclasses.replace(unet, params=params)
             return sds(u, schedule, x, key=jax.random.PRNGKey(4), cond=cond, uncond=uncond, reference=ref,
@@ -253,6 +288,13 @@ def test_unet_sds_has_no_parameter_gradient_and_sharing_off_is_plain_sds(unet_ca
     np.testing.assert_allclose(np.asarray(off.grad), np.asarray(plain.grad), rtol=1e-5, atol=1e-5 * scale)
     np.testing.assert_array_equal(np.asarray(off.noise), np.asarray(plain.noise))
     assert float(jnp.abs(shared.grad - plain.grad).max()) > 1e-4  # sharing changes the prediction
+    # with a reference guidance scale, sharing off is plain SDS too, and on it moves the prediction by r (ε_c,ref − ε_c)
+    off_r, _ = run(unet, x, jnp.float32(-jnp.inf), False, 4.0)
+    np.testing.assert_allclose(np.asarray(off_r.grad), np.asarray(plain.grad), rtol=1e-5, atol=1e-5 * scale)
+    on_1, _ = run(unet, x, jnp.float32(0.0), False, 1.0)
+    on_3, _ = run(unet, x, jnp.float32(0.0), False, 3.0)
+    np.testing.assert_allclose(np.asarray(on_3.grad - plain.grad), 3.0 * np.asarray(on_1.grad - plain.grad), rtol=1e-4, atol=1e-4 * scale)
+    assert float(jnp.abs(on_1.grad - plain.grad).max()) > 1e-4
 
 
 # --- the CLIP loss -------------------------------------------------------------------------------------------------

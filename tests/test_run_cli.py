@@ -216,7 +216,8 @@ def test_zero_steps_give_back_the_input_mesh(files, capsys):
     # Stage II's SDS settings are flags, recorded in the resolved config
     sds = ("--t-range", "0.1,0.5", "--reference-ratio", "0.25", "--sharing-bias", "1.5", "--stage2-lr", "1e-3",
            "--regularizer-weight", "7", "--rotation-weight", "40", "--stage1-lr", "3e-5", "--stage1-shrink-weight", "2",
-           "--stage2-shrink-weight", "5", "--stage1-anisotropy-weight", "3", "--stage2-anisotropy-weight", "9")
+           "--stage2-shrink-weight", "5", "--stage1-anisotropy-weight", "3", "--stage2-anisotropy-weight", "9",
+           "--reference-scale", "6")
     out2 = files["root"] / "zero_sds_flags"
     assert main(args_for(files["bundle"], files["mesh"], out2, *zero, *sds)) == 0
     rc = json.loads((out2 / "config.json").read_text())["settings"]["run_config"]
@@ -224,6 +225,7 @@ def test_zero_steps_give_back_the_input_mesh(files, capsys):
     assert rc["stage1"]["learning_rate"] == 3e-5 and rc["stage1"]["shrink_weight"] == 2.0 and s2["shrink_weight"] == 5.0
     assert rc["stage1"]["anisotropy_weight"] == 3.0 and s2["anisotropy_weight"] == 9.0 and s2["anisotropy_limit"] == 2.0
     assert s2["t_range"] == [0.1, 0.5] and s2["reference_ratio"] == 0.25 and s2["sharing"]["log_bias"] == 1.5
+    assert s2["reference_scale"] == 6.0
     assert s2["learning_rate"] == 1e-3 and s2["regularizer_weight"] == 7.0 and s2["rotation_weight"] == 40.0
     # the folder policy on a folder this tool wrote: refused without a flag, replaced with --overwrite
     capsys.readouterr()
@@ -523,6 +525,7 @@ def _bad_cases(files, tmp_path):
         "zero learning rate": (["--mesh", mesh, "--model", bundle, "--stage2-lr", "0"], "--stage2-lr"),
         "negative Stage I learning rate": (["--mesh", mesh, "--model", bundle, "--stage1-lr", "-1"], "--stage1-lr"),
         "negative regulariser weight": (["--mesh", mesh, "--model", bundle, "--regularizer-weight", "-1"], "--regularizer-weight"),
+        "negative reference scale": (["--mesh", mesh, "--model", bundle, "--reference-scale", "-2"], "--reference-scale -2.0"),
         "negative blend weight": (["--mesh", mesh, "--model", bundle, "--prompt", "-0.5 a giraffe + 1.5 a pig"], "negative"),
         "NaN blend weight": (["--mesh", mesh, "--model", bundle, "--prompt", "nan a giraffe + 1 a pig"], "not a finite number"),
         "blend part without text": (["--mesh", mesh, "--model", bundle, "--prompt", "0.5 + 0.5 a pig"], "no text"),
@@ -541,7 +544,7 @@ def _bad_cases(files, tmp_path):
 @pytest.mark.parametrize("case", ["missing mesh", "unreadable mesh", "empty prompt", "unknown species", "weights folder without weights",
                                   "corrupted bundle", "bad CLIP folder", "tiny priors absent", "too many devices", "zero views",
                                   "preset without Stage I", "unknown preset", "reversed t range", "reference ratio above 1",
-                                  "zero learning rate", "negative regulariser weight", "negative blend weight", "NaN blend weight",
+                                  "zero learning rate", "negative regulariser weight", "negative reference scale", "negative blend weight", "NaN blend weight",
                                   "blend part without text", "blend of an unknown species", "missing region file",
                                   "unreadable region file", "region of the wrong length", "region weight above 1",
                                   "non-finite region weight", "region index out of range", "empty region",

@@ -90,6 +90,10 @@ def _parser() -> argparse.ArgumentParser:
     add("--sharing-locality", type=float, default=None, metavar="SIGMA",
         help="pose-aligned SDS: a spatial prior on the reference's keys, each target pixel drawing on the reference "
         f"within about SIGMA image widths of it (default: {_PAPER} off, the paper's sharing)")
+    add("--reference-scale", type=float, default=None, metavar="R",
+        help="pose-aligned SDS: give the reference a guidance scale of its own, eps_u + S (eps_c - eps_u) + "
+        "R (eps_c,ref - eps_c), with unshared eps_u and eps_c, instead of sharing in both CFG halves, where the "
+        f"reference's effect largely cancels (default: {_PAPER} off, the paper's form)")
     add("--stage1-lr", type=float, default=None, metavar="LR",
         help=f"Stage I's Adam learning rate (default: {_PAPER} the paper's 2e-5)")
     add("--stage2-lr", type=float, default=None, metavar="LR",
@@ -150,7 +154,7 @@ def _parser() -> argparse.ArgumentParser:
 
 #: flags that are Job fields of the same name (the rest: prompts' default, --out, --resume/--overwrite, --quiet).
 JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "resolution",
-             "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "sharing_locality", "stage1_lr", "stage2_lr",
+             "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "sharing_locality", "reference_scale", "stage1_lr", "stage2_lr",
              "regularizer_weight", "rotation_weight", "stage1_shrink_weight", "stage2_shrink_weight", "stage1_anisotropy_weight", "stage2_anisotropy_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
              "evaluator_views", "dtype", "region", "region_rings", "concepts")
 

@@ -23,11 +23,22 @@ variance interpolation); the first ``C`` are ε. A ``v_prediction`` model's outp
 and every attention layer of the U-Net shares with it (``UNet(..., reference=...)``). Each CFG half has its own
 reference: the conditional half shares with ``x0_ref`` under the reference prompt's states, the unconditional half
 with ``x0_ref`` under the unconditional states. With ``Sharing(log_bias=-inf)`` the result equals plain SDS.
+
+**A reference guidance scale** (ours; ``SDSReference.scale = r``). In the paper's form both CFG halves share with the
+reference, so ``ε_c − ε_u`` largely cancels what the reference changes, and only the text's direction is multiplied
+by s. With a scale r the reference gets a guidance direction of its own, over the prompt alone:
+
+    ε̂ = ε_u + s (ε_c − ε_u) + r (ε_c,ref − ε_c)
+
+where ``ε_u`` and ``ε_c`` are the plain (unshared) predictions and ``ε_c,ref`` the conditional one shared with the
+reference. Its passes cost the same as the paper's form (the target twice and the reference once per prompt, plus the
+unconditional target, against the target and the reference twice each). r = 0 is plain SDS.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from functools import partial
 from typing import Any, NamedTuple
 
@@ -39,7 +50,7 @@ from ..models import Reference, Sharing
 from ._schedule import NoiseSchedule
 
 
-@partial(jax.tree_util.register_dataclass, data_fields=["x0", "cond", "uncond"], meta_fields=["ratio"])
+@partial(jax.tree_util.register_dataclass, data_fields=["x0", "cond", "uncond"], meta_fields=["ratio", "scale"])
 @dataclasses.dataclass(frozen=True)
 class SDSReference:
     """The reference branch of pose-aligned SDS (a pytree; ``ratio`` is static).
@@ -50,16 +61,22 @@ class SDSReference:
         for a blend, one per prompt of ``sds``'s ``cond``.
       uncond: (L, D) text states of the unconditional half's reference (the negative / empty prompt).
       ratio: reference timestep ``t_ref = ⌊ratio · t⌋``; ½ in the paper, 1 for the "reference at t" ablation.
+      scale: None (the paper's form: both CFG halves share with the reference) or the reference guidance scale r
+        (a finite number >= 0; see the module docstring). ``uncond`` is then unused, since the unconditional
+        half runs without the reference.
     """
 
     x0: Float[Array, "N H W C"]
     cond: Float[Array, "L D"] | Float[Array, "K L D"]
     uncond: Float[Array, "L D"]
     ratio: float = 0.5
+    scale: float | None = None
 
     def __post_init__(self):
         if not 0.0 <= float(self.ratio) <= 1.0:
             raise ValueError(f"SDSReference: ratio must lie in [0, 1], got {self.ratio}")
+        if self.scale is not None and not (math.isfinite(float(self.scale)) and float(self.scale) >= 0.0):
+            raise ValueError(f"SDSReference: scale must be None or a finite number >= 0, got {self.scale}")
 
 
 class SDSOutput(NamedTuple):
@@ -164,21 +181,35 @@ def sds(
         abar_ref = abar_all[t_ref][:, None, None, None]
         x0_ref = jnp.sqrt(abar_ref) * reference.x0 + jnp.sqrt(1.0 - abar_ref) * noise
         ref_conds = reference.cond if blended else reference.cond[None]
-        ref_texts = per_view(jnp.concatenate([ref_conds, reference.uncond[None]]))
-        ref = Reference(
-            x=sg(jnp.concatenate([x0_ref] * (K + 1))), t=jnp.concatenate([t_ref] * (K + 1)).astype(jnp.float32),
-            text_states=sg(ref_texts),
-        )
-        out = frozen(xs, t2, sg(texts), reference=ref, sharing=sharing)
+        if reference.scale is None:
+            ref_texts = per_view(jnp.concatenate([ref_conds, reference.uncond[None]]))
+            ref = Reference(
+                x=sg(jnp.concatenate([x0_ref] * (K + 1))), t=jnp.concatenate([t_ref] * (K + 1)).astype(jnp.float32),
+                text_states=sg(ref_texts),
+            )
+            out = frozen(xs, t2, sg(texts), reference=ref, sharing=sharing)
+        else:
+            # the plain predictions of every prompt and of the unconditional prompt, then the prompts' shared ones
+            out = frozen(xs, t2, sg(texts))
+            ref = Reference(
+                x=sg(jnp.concatenate([x0_ref] * K)), t=jnp.concatenate([t_ref] * K).astype(jnp.float32),
+                text_states=sg(per_view(jnp.concatenate([ref_conds, reference.uncond[None]]))[: K * N]),
+            )
+            out_ref = frozen(xs[: K * N], t2[: K * N], sg(texts[: K * N]), reference=ref, sharing=sharing)
+            out = jnp.concatenate([out, out_ref])
     out = sg(jnp.asarray(out, x.dtype))
-    eps = _eps_from_output(out, xs, jnp.concatenate([abar] * (K + 1)), schedule.prediction_type)
-    eps = eps.reshape(K + 1, N, *eps.shape[1:])
+    M = K + 1 if reference is None or reference.scale is None else 2 * K + 1
+    eps = _eps_from_output(out, jnp.concatenate([xs, xs[: (M - K - 1) * N]]), jnp.concatenate([abar] * M), schedule.prediction_type)
+    eps = eps.reshape(M, N, *eps.shape[1:])
     eps_u = eps[K]
-    if blended:
-        eps_c = jnp.tensordot(sg(cond_weights).astype(eps.dtype), eps[:K], axes=1)
-    else:
-        eps_c = eps[0]
+
+    def combine(e):  # (K, N, H, W, C) -> the blend's (N, H, W, C)
+        return jnp.tensordot(sg(cond_weights).astype(eps.dtype), e, axes=1) if blended else e[0]
+
+    eps_c = combine(eps[:K])
     eps_hat = eps_u + guidance_scale * (eps_c - eps_u)
+    if M > K + 1:
+        eps_hat = eps_hat + reference.scale * (combine(eps[K + 1:]) - eps_c)
     grad = (1.0 - abar)[:, None, None, None] * (eps_hat - noise)
     # ½‖x − sg(x − ∇)‖² written as ⟨sg(∇), x − sg(x)⟩ + ½‖sg(∇)‖²: the same value and, in floating point too,
     # the gradient ∇ exactly (x − (x − ∇) would round).

@@ -45,6 +45,8 @@ class StageConfig:
       guidance_scale: CFG scale s. t_range: timestep fractions. reference_ratio: ``t_ref = ⌊ratio · t⌋``.
       reference_prompt: ``"same"`` (the prompt's states) or ``"base"`` (the run's base prompt) for the reference.
       sharing: the U-Net's reference-sharing options.
+      reference_scale: None (the paper's pose-aligned SDS: both CFG halves share with the reference) or a reference
+        guidance scale r, ``ε̂ = ε_u + s (ε_c − ε_u) + r (ε_c,ref − ε_c)`` (``guidance.SDSReference.scale``; ours).
       regularizer: ``"none"``, ``"paper"`` (``weight · mean‖J − I‖_F``) or ``"anchors"`` (``weight · mean((J − I)²)``).
       regularizer_weight: its weight.
       rotation_weight: weight of the rotation regulariser ``w · mean_i ‖skew(J_i)‖²_F``, ``skew(J) = (J − Jᵀ)/2``:
@@ -75,6 +77,7 @@ class StageConfig:
     reference_ratio: float = 0.5
     reference_prompt: str = "same"
     sharing: Sharing = Sharing()
+    reference_scale: float | None = None
     regularizer: str = "none"
     regularizer_weight: float = 0.0
     rotation_weight: float = 0.0
@@ -120,6 +123,10 @@ class StageConfig:
             raise ValueError(f"{type(self).__name__}: regularizer={self.regularizer!r} needs representation='jacobian'")
         if self.rotation_weight > 0 and self.representation != "jacobian":
             raise ValueError(f"{type(self).__name__}: rotation_weight needs representation='jacobian'")
+        if self.reference_scale is not None and not (
+            isinstance(self.reference_scale, (int, float)) and math.isfinite(self.reference_scale) and self.reference_scale >= 0
+        ):
+            raise ValueError(f"{type(self).__name__}.reference_scale must be None or a non-negative finite number, got {self.reference_scale!r}")
         if not isinstance(self.sharing, Sharing):
             raise ValueError(f"{type(self).__name__}.sharing must be a Sharing, got {type(self.sharing).__name__}")
 

@@ -77,7 +77,8 @@ class Job:
       stage1_steps, stage2_steps: Adam steps. views: cameras per step (both stages). resolution: render size.
       guidance_scale, t_range, reference_ratio, sharing_bias: the SDS stages' CFG scale, timestep fractions
         (lo, hi), reference noise ratio and log-bias on the reference's keys. sharing_locality: σ of the spatial
-        prior on the reference's keys (``models.Sharing.locality``), in image widths.
+        prior on the reference's keys (``models.Sharing.locality``), in image widths. reference_scale: the
+        pose-aligned reference's own guidance scale (``StageConfig.reference_scale``; None: the paper's form).
       stage1_lr: Stage I's learning rate. stage2_lr, regularizer_weight, rotation_weight: Stage II's learning
         rate and regulariser weights. stage1_shrink_weight, stage2_shrink_weight: each stage's shrink regulariser
         (``StageConfig.shrink_weight``). stage1_anisotropy_weight, stage2_anisotropy_weight: each stage's anisotropy
@@ -113,6 +114,7 @@ class Job:
     reference_ratio: float | None = None
     sharing_bias: float | None = None
     sharing_locality: float | None = None
+    reference_scale: float | None = None
     stage1_lr: float | None = None
     stage2_lr: float | None = None
     regularizer_weight: float | None = None
@@ -175,6 +177,7 @@ RECOMMENDED_SETTINGS = (
     ("reference_ratio", "reference_ratio", (1, 2), "reference_ratio", "diffusion"),
     ("sharing_bias", "sharing_log_bias", (1, 2), "sharing.log_bias", "diffusion"),
     ("sharing_locality", "sharing_locality", (1, 2), "sharing.locality", "diffusion"),
+    ("reference_scale", "reference_scale", (1, 2), "reference_scale", "diffusion"),
     ("stage1_lr", "stage1_learning_rate", (1,), "learning_rate", "always"),
     ("stage2_lr", "stage2_learning_rate", (2,), "learning_rate", "always"),
     ("regularizer_weight", "regularizer_weight", (2,), "regularizer_weight", "regularizer"),
@@ -292,7 +295,8 @@ def check_job(job: Job) -> None:
               ("stage1_anisotropy_weight", "--stage1-anisotropy-weight", non_negative, "a non-negative number"),
               ("stage2_anisotropy_weight", "--stage2-anisotropy-weight", non_negative, "a non-negative number"),
               ("sharing_bias", "--sharing-bias", lambda x: True, "a finite number"),
-              ("sharing_locality", "--sharing-locality", positive, "a positive number"))
+              ("sharing_locality", "--sharing-locality", positive, "a positive number"),
+              ("reference_scale", "--reference-scale", non_negative, "a non-negative number"))
     for attr, flag, ok, what in checks:
         v = getattr(job, attr)
         if v is not None and not _finite(v, ok):

@@ -242,7 +242,8 @@ def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, 
         if config.guidance == "pose_aligned":
             src_img = draw(shared.V0, background="white")
             overflow = overflow | jnp.any(src_img.overflow)
-            reference = SDSReference(x0=sg(src_img.rgb * 2.0 - 1.0), cond=emb.reference, uncond=emb.uncond, ratio=config.reference_ratio)
+            reference = SDSReference(x0=sg(src_img.rgb * 2.0 - 1.0), cond=emb.reference, uncond=emb.uncond, ratio=config.reference_ratio,
+                                     scale=config.reference_scale)
         out = sds(
             priors.unet, priors.schedule, img.rgb * 2.0 - 1.0, key=k_guide, cond=emb.cond, uncond=emb.uncond, cond_weights=emb.weights,
             guidance_scale=local.guidance_scale, t_range=config.t_range, reference=reference, sharing=config.sharing,
