@@ -217,7 +217,7 @@ def test_zero_steps_give_back_the_input_mesh(files, capsys):
     sds = ("--t-range", "0.1,0.5", "--reference-ratio", "0.25", "--sharing-bias", "1.5", "--stage2-lr", "1e-3",
            "--regularizer-weight", "7", "--rotation-weight", "40", "--stage1-lr", "3e-5", "--stage1-shrink-weight", "2",
            "--stage2-shrink-weight", "5", "--stage1-anisotropy-weight", "3", "--stage2-anisotropy-weight", "9",
-           "--reference-scale", "6")
+           "--reference-scale", "6", "--stage1-contact-weight", "4", "--stage2-contact-weight", "8")
     out2 = files["root"] / "zero_sds_flags"
     assert main(args_for(files["bundle"], files["mesh"], out2, *zero, *sds)) == 0
     rc = json.loads((out2 / "config.json").read_text())["settings"]["run_config"]
@@ -225,7 +225,7 @@ def test_zero_steps_give_back_the_input_mesh(files, capsys):
     assert rc["stage1"]["learning_rate"] == 3e-5 and rc["stage1"]["shrink_weight"] == 2.0 and s2["shrink_weight"] == 5.0
     assert rc["stage1"]["anisotropy_weight"] == 3.0 and s2["anisotropy_weight"] == 9.0 and s2["anisotropy_limit"] == 2.0
     assert s2["t_range"] == [0.1, 0.5] and s2["reference_ratio"] == 0.25 and s2["sharing"]["log_bias"] == 1.5
-    assert s2["reference_scale"] == 6.0
+    assert s2["reference_scale"] == 6.0 and rc["stage1"]["contact_weight"] == 4.0 and s2["contact_weight"] == 8.0
     assert s2["learning_rate"] == 1e-3 and s2["regularizer_weight"] == 7.0 and s2["rotation_weight"] == 40.0
     # the folder policy on a folder this tool wrote: refused without a flag, replaced with --overwrite
     capsys.readouterr()

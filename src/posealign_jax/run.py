@@ -112,6 +112,10 @@ def _parser() -> argparse.ArgumentParser:
             help=f"weight of Stage {'I' * n}'s anisotropy regulariser, W * mean over faces of relu(s1/s2 - 2)^2 over the "
             "face's principal stretches s1 >= s2 from the source: it resists faces pulled into needles and leaves "
             f"uniform growth free (default: {_PAPER} 0 = off)")
+        add(f"--stage{n}-contact-weight", type=float, default=None, metavar="W",
+            help=f"weight of Stage {'I' * n}'s contact regulariser: vertices at least two mean edge lengths apart in the "
+            "source pay relu(1 - d/e)^2 for coming within one edge length e of each other, so that a limb cannot be "
+            f"folded into the body (default: {_PAPER} 0 = off)")
     add("--seed", type=int, default=0, help="run seed: prompt i of stage n uses fold_in(fold_in(PRNGKey(seed), n), i) (default: 0)")
     add("--region", type=Path, default=None, metavar="FILE",
         help="deform only this region of the mesh: a .npy of one weight in [0, 1] per vertex of the --mesh file, or a "
@@ -155,7 +159,7 @@ def _parser() -> argparse.ArgumentParser:
 #: flags that are Job fields of the same name (the rest: prompts' default, --out, --resume/--overwrite, --quiet).
 JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "resolution",
              "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "sharing_locality", "reference_scale", "stage1_lr", "stage2_lr",
-             "regularizer_weight", "rotation_weight", "stage1_shrink_weight", "stage2_shrink_weight", "stage1_anisotropy_weight", "stage2_anisotropy_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
+             "regularizer_weight", "rotation_weight", "stage1_shrink_weight", "stage2_shrink_weight", "stage1_anisotropy_weight", "stage2_anisotropy_weight", "stage1_contact_weight", "stage2_contact_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
              "evaluator_views", "dtype", "region", "region_rings", "concepts")
 
 

@@ -16,6 +16,8 @@ Public names, grouped:
   ``load_region``, ``REGION_RINGS``.
 - Principal stretches (``_stretch.py``): ``face_stretches``, ``shrink_energy`` (a regulariser against thinning),
   ``anisotropy_energy`` (against needles).
+- Contact (``_contact.py``): ``contact_energy`` (a regulariser against parts pressed into each other),
+  ``mean_edge_length``.
 - Quality metrics (``_quality.py``): ``angle_defect``, ``aspect_ratio``, ``gaussian_curvature_similarity``,
   ``mean_aspect_ratio``, ``self_intersecting_faces``, ``self_intersection_ratio``; the self-intersection test's
   broad and narrow phases ``candidate_pairs``, ``integer_shift``, ``triangles_meet``.
@@ -48,6 +50,7 @@ from ._quality import (
     self_intersection_ratio,
 )
 from ._stretch import anisotropy_energy, face_stretches, shrink_energy
+from ._contact import contact_energy, mean_edge_length
 from ._quality import _candidate_pairs as candidate_pairs
 from ._quality import _integer_shift as integer_shift
 from ._quality import _triangles_meet as triangles_meet
@@ -65,6 +68,8 @@ __all__ = [
     "REGION_RINGS", "Region", "RegionError", "load_region", "region_change", "region_mask",
     # principal stretches
     "anisotropy_energy", "face_stretches", "shrink_energy",
+    # contact
+    "contact_energy", "mean_edge_length",
     # quality metrics
     "angle_defect", "aspect_ratio", "gaussian_curvature_similarity", "mean_aspect_ratio", "self_intersecting_faces",
     "self_intersection_ratio", "candidate_pairs", "integer_shift", "triangles_meet",

@@ -59,6 +59,9 @@ class StageConfig:
       anisotropy_weight: weight of the anisotropy regulariser ``w · mean_f relu(σ₁/σ₂ − κ)²``, κ =
         ``anisotropy_limit`` (``geometry.anisotropy_energy``): it resists faces stretched into needles (a triangle's
         aspect ratio grows with σ₁/σ₂), leaving uniform growth and moderate lengthening free (ours; 0 = off).
+      contact_weight: weight of the contact regulariser ``w · geometry.contact_energy``: vertices apart in the source
+        (≥ 2r) pay ``relu(1 − d/r)²`` for coming within r of each other, r = ``contact_radius`` × the source's mean
+        edge length, so that a guide cannot fold a limb into the body (self-intersections; ours; 0 = off).
       camera: the camera distribution.
       raster: renderer settings; None = planned with ``plan_capacity`` before the loop.
     """
@@ -84,6 +87,8 @@ class StageConfig:
     shrink_weight: float = 0.0
     anisotropy_weight: float = 0.0
     anisotropy_limit: float = 2.0
+    contact_weight: float = 0.0
+    contact_radius: float = 1.0
     camera: CameraConfig = CameraConfig()
     raster: RasterSettings | None = None
 
@@ -107,12 +112,14 @@ class StageConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{type(self).__name__}.{name} must be a positive finite number, got {v!r}")
-        for name in ("directional_weight", "regularizer_weight", "rotation_weight", "shrink_weight", "anisotropy_weight"):
+        for name in ("directional_weight", "regularizer_weight", "rotation_weight", "shrink_weight", "anisotropy_weight", "contact_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{type(self).__name__}.{name} must be a non-negative finite number, got {v!r}")
         if not (isinstance(self.anisotropy_limit, (int, float)) and math.isfinite(self.anisotropy_limit) and self.anisotropy_limit >= 1):
             raise ValueError(f"{type(self).__name__}.anisotropy_limit must be a finite number >= 1, got {self.anisotropy_limit!r}")
+        if not (isinstance(self.contact_radius, (int, float)) and math.isfinite(self.contact_radius) and self.contact_radius > 0):
+            raise ValueError(f"{type(self).__name__}.contact_radius must be a positive finite number, got {self.contact_radius!r}")
         lo, hi = self.t_range
         if not 0.0 <= lo <= hi <= 1.0:
             raise ValueError(f"{type(self).__name__}.t_range must satisfy 0 <= lo <= hi <= 1, got {self.t_range}")

@@ -82,7 +82,8 @@ class Job:
       stage1_lr: Stage I's learning rate. stage2_lr, regularizer_weight, rotation_weight: Stage II's learning
         rate and regulariser weights. stage1_shrink_weight, stage2_shrink_weight: each stage's shrink regulariser
         (``StageConfig.shrink_weight``). stage1_anisotropy_weight, stage2_anisotropy_weight: each stage's anisotropy
-        regulariser (``StageConfig.anisotropy_weight``).
+        regulariser (``StageConfig.anisotropy_weight``). stage1_contact_weight, stage2_contact_weight: each stage's contact
+        regulariser (``StageConfig.contact_weight``).
       devices: shard the prompts over this many devices, or ``"all"``; None = one device.
       checkpoint_every: write OUT/checkpoints every N steps (and at each stage's end).
       picture_size, turntable_frames: pixels per view of renders.png/turntable.gif, and the GIF's frames.
@@ -123,6 +124,8 @@ class Job:
     stage2_shrink_weight: float | None = None
     stage1_anisotropy_weight: float | None = None
     stage2_anisotropy_weight: float | None = None
+    stage1_contact_weight: float | None = None
+    stage2_contact_weight: float | None = None
     devices: int | str | None = None
     checkpoint_every: int = 25
     picture_size: int = 192
@@ -186,6 +189,8 @@ RECOMMENDED_SETTINGS = (
     ("stage2_shrink_weight", "stage2_shrink_weight", (2,), "shrink_weight", "always"),
     ("stage1_anisotropy_weight", "stage1_anisotropy_weight", (1,), "anisotropy_weight", "always"),
     ("stage2_anisotropy_weight", "stage2_anisotropy_weight", (2,), "anisotropy_weight", "always"),
+    ("stage1_contact_weight", "stage1_contact_weight", (1,), "contact_weight", "always"),
+    ("stage2_contact_weight", "stage2_contact_weight", (2,), "contact_weight", "always"),
 )
 RECOMMENDED_KEYS = tuple(dict.fromkeys(row[1] for row in RECOMMENDED_SETTINGS))
 _APPLIES = {
@@ -294,6 +299,8 @@ def check_job(job: Job) -> None:
               ("stage2_shrink_weight", "--stage2-shrink-weight", non_negative, "a non-negative number"),
               ("stage1_anisotropy_weight", "--stage1-anisotropy-weight", non_negative, "a non-negative number"),
               ("stage2_anisotropy_weight", "--stage2-anisotropy-weight", non_negative, "a non-negative number"),
+              ("stage1_contact_weight", "--stage1-contact-weight", non_negative, "a non-negative number"),
+              ("stage2_contact_weight", "--stage2-contact-weight", non_negative, "a non-negative number"),
               ("sharing_bias", "--sharing-bias", lambda x: True, "a finite number"),
               ("sharing_locality", "--sharing-locality", positive, "a positive number"),
               ("reference_scale", "--reference-scale", non_negative, "a non-negative number"))

@@ -58,8 +58,8 @@ from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from .._types import Array, Float, Int
-from ..geometry import (Mesh, PoissonSystem, Region, anisotropy_energy, face_jacobians, face_normals, jacobian_rhs, laplacian_coordinates, poisson_change,
-                        poisson_system, region_change, shrink_energy, solve_poisson)
+from ..geometry import (Mesh, PoissonSystem, Region, anisotropy_energy, contact_energy, face_jacobians, face_normals, jacobian_rhs, laplacian_coordinates,
+                        mean_edge_length, poisson_change, poisson_system, region_change, shrink_energy, solve_poisson)
 from ..guidance import SDSReference, clip_loss, sds
 from ..render import RasterSettings, RenderOverflowError, backgrounds, plan_capacity, render, sample_cameras
 from ._config import StageConfig
@@ -254,6 +254,9 @@ def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, 
         reg = reg + config.shrink_weight * shrink_energy(shared.V0, V, shared.F)
     if config.anisotropy_weight > 0:
         reg = reg + config.anisotropy_weight * anisotropy_energy(shared.V0, V, shared.F, config.anisotropy_limit)
+    if config.contact_weight > 0:
+        r = config.contact_radius * mean_edge_length(shared.V0, shared.F)
+        reg = reg + config.contact_weight * contact_energy(shared.V0, V, shared.F, r)
     return config.guidance_weight * g + reg, (g, reg, overflow)
 
 
