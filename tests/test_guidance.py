@@ -288,13 +288,12 @@ def test_unet_sds_has_no_parameter_gradient_and_sharing_off_is_plain_sds(unet_ca
     np.testing.assert_allclose(np.asarray(off.grad), np.asarray(plain.grad), rtol=1e-5, atol=1e-5 * scale)
     np.testing.assert_array_equal(np.asarray(off.noise), np.asarray(plain.noise))
     assert float(jnp.abs(shared.grad - plain.grad).max()) > 1e-4  # sharing changes the prediction
-    # with a reference guidance scale, sharing off is plain SDS too, and on it moves the prediction by r (ε_c,ref − ε_c)
+    # with a reference guidance scale (one compilation: the log-bias is traced), sharing off is plain SDS too, and on
+    # it moves the prediction (the formula itself is checked against the fake predictor above)
     off_r, _ = run(unet, x, jnp.float32(-jnp.inf), False, 4.0)
     np.testing.assert_allclose(np.asarray(off_r.grad), np.asarray(plain.grad), rtol=1e-5, atol=1e-5 * scale)
-    on_1, _ = run(unet, x, jnp.float32(0.0), False, 1.0)
-    on_3, _ = run(unet, x, jnp.float32(0.0), False, 3.0)
-    np.testing.assert_allclose(np.asarray(on_3.grad - plain.grad), 3.0 * np.asarray(on_1.grad - plain.grad), rtol=1e-4, atol=1e-4 * scale)
-    assert float(jnp.abs(on_1.grad - plain.grad).max()) > 1e-4
+    on_r, _ = run(unet, x, jnp.float32(0.0), False, 4.0)
+    assert float(jnp.abs(on_r.grad - plain.grad).max()) > 1e-4
 
 
 # --- the CLIP loss -------------------------------------------------------------------------------------------------
