@@ -31,8 +31,9 @@ by s. With a scale r the reference gets a guidance direction of its own, over th
     ε̂ = ε_u + s (ε_c − ε_u) + r (ε_c,ref − ε_c)
 
 where ``ε_u`` and ``ε_c`` are the plain (unshared) predictions and ``ε_c,ref`` the conditional one shared with the
-reference. Its passes cost the same as the paper's form (the target twice and the reference once per prompt, plus the
-unconditional target, against the target and the reference twice each). r = 0 is plain SDS.
+reference. For one prompt it runs as many images through the U-Net as the paper's form, four per view (the target
+unconditional, conditional, and conditional with the reference, and the reference once, against the target and the
+reference twice each); a blend of K prompts runs 3K + 1 against 2K + 2. r = 0 is plain SDS.
 """
 
 from __future__ import annotations
