@@ -82,8 +82,8 @@ class Job:
       stage1_lr: Stage I's learning rate. stage2_lr, regularizer_weight, rotation_weight: Stage II's learning
         rate and regulariser weights. stage1_shrink_weight, stage2_shrink_weight: each stage's shrink regulariser
         (``StageConfig.shrink_weight``). stage1_anisotropy_weight, stage2_anisotropy_weight: each stage's anisotropy
-        regulariser (``StageConfig.anisotropy_weight``). stage1_contact_weight, stage2_contact_weight: each stage's contact
-        regulariser (``StageConfig.contact_weight``).
+        regulariser (``StageConfig.anisotropy_weight``). stage1_contact_weight, stage2_contact_weight: each stage's
+        contact regulariser (``StageConfig.contact_weight``).
       devices: shard the prompts over this many devices, or ``"all"``; None = one device.
       checkpoint_every: write OUT/checkpoints every N steps (and at each stage's end).
       picture_size, turntable_frames: pixels per view of renders.png/turntable.gif, and the GIF's frames.

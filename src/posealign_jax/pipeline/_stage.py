@@ -255,8 +255,8 @@ def _objective(r, local: _Local, shared: _Shared, keys, *, config: StageConfig, 
     if config.anisotropy_weight > 0:
         reg = reg + config.anisotropy_weight * anisotropy_energy(shared.V0, V, shared.F, config.anisotropy_limit)
     if config.contact_weight > 0:
-        r = config.contact_radius * mean_edge_length(shared.V0, shared.F)
-        reg = reg + config.contact_weight * contact_energy(shared.V0, V, shared.F, r)
+        radius = config.contact_radius * mean_edge_length(shared.V0, shared.F)
+        reg = reg + config.contact_weight * contact_energy(shared.V0, V, shared.F, radius)
     return config.guidance_weight * g + reg, (g, reg, overflow)
 
 
