@@ -15,8 +15,7 @@ other's vertices before it can pass through its faces. ``r`` defaults to the sou
 The sum is over all pairs, in row blocks of ``block`` vertices, with squared distances by the Gram identity (memory
 ``block × V``; time ``V²``: about 1.7 M pairs for the ~1.3 k-vertex tiny-world creatures, 10⁸ for a 10 k-vertex
 mesh). In float32 the identity's rounding is about 1e-7 of the squared extent: negligible against ``r²`` for meshes
-normalised to unit size with edges above 1e-3 of it. Pure JAX, differentiable,
-jit-able.
+normalised to unit size with edges above 1e-3 of it. Pure JAX, differentiable, jit-able.
 """
 
 from __future__ import annotations

@@ -194,7 +194,7 @@ def sds(
             out = frozen(xs, t2, sg(texts))
             ref = Reference(
                 x=sg(jnp.concatenate([x0_ref] * K)), t=jnp.concatenate([t_ref] * K).astype(jnp.float32),
-                text_states=sg(per_view(jnp.concatenate([ref_conds, reference.uncond[None]]))[: K * N]),
+                text_states=sg(jnp.broadcast_to(ref_conds[:, None], (K, N, L, D)).reshape(K * N, L, D)),
             )
             out_ref = frozen(xs[: K * N], t2[: K * N], sg(texts[: K * N]), reference=ref, sharing=sharing)
             out = jnp.concatenate([out, out_ref])
