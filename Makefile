@@ -32,7 +32,7 @@ TEST_WORKERS ?= 2
 test: $(STAMP)
 	$(PY) -m pytest -q -m "not slow" -n $(TEST_WORKERS) --dist loadfile --durations=30
 
-# The embedded default job (a sitting teddy bear -> "a giraffe", "a horse", "a pig" with the tiny priors) into
+# The embedded default job (a sitting horse -> "a giraffe", "an elephant", "a dachshund" with the tiny priors) into
 # runs/demo; --overwrite replaces only a folder this tool wrote, so a second `make demo` starts afresh.
 demo: $(RUN_STAMP)
 	$(PY) -m posealign_jax.run --out runs/demo --overwrite

@@ -10,9 +10,9 @@ times each part alone, vmapped over the same prompts as the full step:
 The parts do not add up exactly to the step (fusion, the host callback's overhead, the loss glue).
 
 ``--default-job`` replaces the icosphere and the random models by what ``python -m posealign_jax.run`` uses with no
-arguments: the default source creature, the shipped tiny priors (``priors.load("tiny")``), the prompts "a giraffe"
-(1 prompt) and "a giraffe", "a horse", "a pig" (3 prompts), embedded by the real text encoders, and the bundle's
-recommended Stage II guidance scale.
+arguments: the default source creature, the shipped tiny priors (``priors.load("tiny")``), the first default prompt
+(1 prompt) or all three (3 prompts), embedded by the real text encoders, and the bundle's recommended Stage II
+guidance scale.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--subdivisions 3] [--views 4] [--resolution 32] [--repeats 3]
     .venv/bin/python benchmarks/bench_pipeline.py --default-job --repeats 5

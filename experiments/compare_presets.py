@@ -1,7 +1,7 @@
 """The experiment that matters: the default job under PoseAlign, its ablations and the baselines, several seeds.
 
-A sweep (``pipeline.run_sweep``, ``python -m posealign_jax.sweep``) of the embedded default source (a sitting teddy
-bear) and its three prompts, one cell per preset and seed, then the table of RESULTS.md's "## Presets on the default
+A sweep (``pipeline.run_sweep``, ``python -m posealign_jax.sweep``) of the embedded default source (a sitting
+horse) and its three prompts, one cell per preset and seed, then the table of RESULTS.md's "## Presets on the default
 job": per preset the evaluator's species accuracy for the prompt's species (single views) and pose-kept rate (views
 whose pose is the source's voted pose), next to the geometry that tells a real gain from a collapse (volume relative
 to the source, mean aspect ratio, self-intersection ratio, Gaussian-curvature similarity) and the tiny CLIP's score.

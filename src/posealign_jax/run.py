@@ -8,10 +8,10 @@ Examples::
     python -m posealign_jax.run --plan --model if-i-xl --clip clip-vit-b32 --dtype float16 \
         --accelerator rtx-6000-ada --mesh cow.obj --out runs/cow_plan   # memory and time, no weights read
 
-The embedded default job: a **sitting teddy bear** of the tiny world (the first held-out individual,
-``world.HELD_OUT.seed_start``, about 2,500 faces) deformed toward "a giraffe", "a horse" and "a pig" with the tiny
-priors and the ``posealign`` preset — a pose the priors are biased against (their training data shows giraffes and
-horses only standing).
+The embedded default job: a **sitting horse** of the tiny world (the first held-out individual,
+``world.HELD_OUT.seed_start``, about 2,500 faces) deformed toward "a giraffe", "an elephant" and "a dachshund" with
+the tiny priors and the ``posealign`` preset. The tiny diffusion prior has seen giraffes (and horses) only standing, so
+"a giraffe" asks for a pose the prior is biased against; elephants and dachshunds it has seen in every pose.
 
 This module only parses the command line into a ``pipeline.Job`` and calls ``pipeline.run_job``, which resolves the
 settings (the preset, then the tiny bundle's recommendations, then the flags), owns the output folder (lock, resume,
@@ -53,7 +53,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="python -m posealign_jax.run",
         description="Deform a mesh toward text prompts with PoseAlign: Stage I (Laplacian coordinates, CLIP loss) then "
         "Stage II (Jacobians, pose-aligned SDS), every prompt in one vmapped run. Without arguments: the embedded default "
-        "job, a sitting teddy bear of the tiny world deformed toward 'a giraffe', 'a horse' and 'a pig' with the tiny priors.",
+        "job, a sitting horse of the tiny world deformed toward 'a giraffe', 'an elephant' and 'a dachshund' with the tiny priors.",
         epilog="Settings: the preset's (the paper's) values, replaced by the tiny bundle's recommended run settings when the "
         "tiny priors are used, replaced by flags. Writes OUT/config.json, OUT/source.obj, OUT/checkpoints/ and per prompt "
         "OUT/<slug>/{mesh.obj, stage1.obj, renders.png, turntable.gif, loss.png, metrics.json, config.json}. "
@@ -61,7 +61,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     add = p.add_argument
     add("--mesh", type=Path, default=None, metavar="PATH",
-        help="source mesh (OBJ, PLY, OFF, STL, GLB) (default: the embedded sitting teddy bear, ~2,500 faces)")
+        help="source mesh (OBJ, PLY, OFF, STL, GLB) (default: the embedded sitting horse, ~2,500 faces)")
     add("--prompt", dest="prompts", action="append", default=[], metavar="TEXT",
         help="a target prompt; repeatable (default: " + ", ".join(repr(t) for t in DEFAULT_PROMPTS) + ")")
     add("--out", type=Path, default=DEFAULT_OUT, metavar="DIR", help=f"output folder (default: {DEFAULT_OUT})")

@@ -22,7 +22,7 @@ from ._priors import Priors, load_priors
 from ._prompts import BlendError, parse_prompt
 
 #: The embedded default source: the first held-out individual of this species and pose, meshed to about this many faces.
-DEFAULT_SPECIES, DEFAULT_POSE, DEFAULT_FACES = "teddy_bear", "sitting", 2500
+DEFAULT_SPECIES, DEFAULT_POSE, DEFAULT_FACES = "horse", "sitting", 2500
 
 
 class JobError(ValueError):

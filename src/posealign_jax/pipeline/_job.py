@@ -55,7 +55,7 @@ from ._prompts import BlendError, parse_prompt
 from ._report import ReportWarning, write_report
 
 FORMAT = 1
-DEFAULT_PROMPTS = ("a giraffe", "a horse", "a pig")
+DEFAULT_PROMPTS = ("a giraffe", "an elephant", "a dachshund")
 STAGE_NAMES = {1: "Stage I", 2: "Stage II"}
 DTYPES = ("float32", "float16", "bfloat16")
 
@@ -68,7 +68,7 @@ class Job:
     preset's value. The field names follow the command line's flags (``stage2_lr`` is ``--stage2-lr``).
 
     Attributes:
-      mesh: the source mesh file (OBJ, PLY, OFF, STL, GLB); None = the embedded sitting teddy bear (~2,500 faces).
+      mesh: the source mesh file (OBJ, PLY, OFF, STL, GLB); None = the embedded sitting horse (~2,500 faces).
       prompts: the target prompts (one vmapped run). preset: a name of ``PRESETS``.
       model: the diffusion prior: ``"tiny"`` (the shipped tiny priors), a tiny bundle folder, or a local
         DeepFloyd-IF pipeline root. clip: CLIP of the Stage I loss: ``"tiny"`` (the tiny bundle's: ``model``'s when

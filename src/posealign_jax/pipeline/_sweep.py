@@ -13,7 +13,7 @@ The grid is a TOML file (read with the stdlib ``tomllib``)::
     stage1_steps = 40
     stage2_steps = 120
 
-- ``meshes``: file paths (relative to the grid file's folder), ``"default"`` for the embedded sitting teddy bear, or
+- ``meshes``: file paths (relative to the grid file's folder), ``"default"`` for the embedded sitting horse, or
   tables ``{path, up, name, region, region_rings}``; a mesh's name (``name``, else its file's stem, slugified) starts
   its cells' ids; ``region`` (a file, ``Job.region``) deforms only that part of it.
 - Every axis is a non-empty list without repeats; ``guidance_scales`` may be left out (the preset's or the bundle's
@@ -83,7 +83,7 @@ TABLE_CSV, TABLE_MD, INDEX = "table.csv", "table.md", "index.html"
 AXES = ("meshes", "prompts", "seeds", "presets", "guidance_scales")
 GRID_KEYS = (*AXES, "settings")
 MESH_KEYS = ("path", "up", "name", "region", "region_rings")
-#: The string that names the embedded default source (a sitting teddy bear) in ``meshes``.
+#: The string that names the embedded default source (a sitting horse) in ``meshes``.
 DEFAULT_MESH = "default"
 #: A hit needs at least this species accuracy and this pose-kept rate (and a clean mesh).
 HIT_SPECIES, HIT_POSE = 0.75, 0.75
