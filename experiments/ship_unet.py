@@ -5,8 +5,8 @@ MANIFEST is re-measured here, never copied: the file hashes, ``held_out_metrics.
 the unchanged evaluator, the protocol of ``eval_priors.py``: DDPM 100 steps, CFG 7.5, 32 per species, key
 ``PRNGKey(0)``) and its two acceptance rows, the smoke set's ``if_eps_mse`` (which the fast suite reproduces), and
 ``training.tiny_if`` (the fine-tune's command on top of the previous record). ``--recommended KEY=VALUE`` (a JSON
-value) sets the bundle's recommended run settings; ``--note`` is added first to the MANIFEST's notes. The status
-stays what the thresholds say ("trained" only if all are met).
+value) sets the bundle's recommended run settings; ``--note`` is put first in the MANIFEST's notes. The status stays
+what the thresholds say ("trained" only if all are met).
 
     .venv/bin/python experiments/ship_unet.py --snapshot experiments/_work/snap/fa3_c \\
         --command "python experiments/train_sharing.py --full-attention ... --out experiments/_work/fa3 --resume" \\
@@ -25,12 +25,20 @@ import jax
 import numpy as np
 
 from posealign_jax import priors as ppriors
-from posealign_jax._io import sha256, write_json
-from posealign_jax.priors import _bundle
-from posealign_jax.priors._eval_priors import THRESHOLDS, if_sample_metrics, smoke_metrics
 
-SHIPPED_TINY = _bundle.SHIPPED / "tiny"
 REPO = Path(__file__).resolve().parents[1]
+TRIAL = "TRIAL CHECKPOINT"
+
+
+def _write(root: Path, manifest: dict) -> None:
+    """The MANIFEST through ``priors.write_manifest`` (which hashes every file), then the keys it does not write."""
+    ppriors.write_manifest(root, status=manifest["status"], metrics=manifest["held_out_metrics"],
+                           training=manifest["training"], data=manifest["data"], recommended=manifest["recommended"],
+                           notes=manifest["notes"])
+    path = root / ppriors.MANIFEST
+    written = json.loads(path.read_text())
+    written["smoke_metrics"] = manifest["smoke_metrics"]
+    path.write_text(json.dumps(written, indent=2) + "\n")
 
 
 def main(argv=None) -> int:
@@ -39,11 +47,11 @@ def main(argv=None) -> int:
     p.add_argument("--command", required=True, help="the fine-tune's command, recorded in training.tiny_if")
     p.add_argument("--note", required=True, help="a note put first in the MANIFEST's notes")
     p.add_argument("--recommended", action="append", default=[], metavar="KEY=VALUE", help="a recommended setting (JSON value)")
-    p.add_argument("--bundle", type=Path, default=SHIPPED_TINY, help="the bundle to change (default: the shipped one)")
+    p.add_argument("--bundle", type=Path, default=ppriors.bundle_root("tiny"), help="the bundle to change (default: the shipped one)")
     p.add_argument("--samples", type=int, default=32, help="IF samples per species")
     a = p.parse_args(argv)
-    if not (a.snapshot / "unet").is_dir():
-        p.error(f"{a.snapshot}/unet does not exist")
+    if not (a.snapshot / "unet").is_dir() or not (a.snapshot / ppriors.MANIFEST).is_file():
+        p.error(f"{a.snapshot} is not a bundle folder with a unet/")
     recommended = {}
     for item in a.recommended:
         key, sep, value = item.partition("=")
@@ -51,43 +59,41 @@ def main(argv=None) -> int:
             p.error(f"--recommended {item!r}: use KEY=VALUE")
         recommended[key] = json.loads(value)
 
-    manifest_path = a.bundle / _bundle.MANIFEST
-    manifest = json.loads(manifest_path.read_text())
+    manifest = json.loads((a.bundle / ppriors.MANIFEST).read_text())
     old_training = manifest["training"]["tiny_if"]
     shutil.rmtree(a.bundle / "unet")
     shutil.copytree(a.snapshot / "unet", a.bundle / "unet")
-    manifest["files"] = {f: sha256(a.bundle / f) for f in _bundle.bundle_files(a.bundle)}
     manifest["recommended"].update(recommended)
-    write_json(manifest_path, manifest)  # the hashes (load() checks them) and settings first, then the measurements
+    _write(a.bundle, manifest)  # the hashes (load() checks them) and the settings first, then the measurements
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         tiny = ppriors.load(a.bundle)
     m = manifest["held_out_metrics"]
     old = m.get("tiny_if", {})
-    m["tiny_if"] = if_sample_metrics(tiny.unet, tiny.schedule, tiny.text_encoder, tiny.evaluator, n=a.samples,
-                                     steps=old.get("sample_steps", 100), guidance_scale=old.get("guidance_scale", 7.5),
-                                     key=jax.random.PRNGKey(0), sampler=old.get("sampler", "ddpm"))
+    m["tiny_if"] = ppriors.if_sample_metrics(tiny.unet, tiny.schedule, tiny.text_encoder, tiny.evaluator, n=a.samples,
+                                             steps=old.get("sample_steps", 100), guidance_scale=old.get("guidance_scale", 7.5),
+                                             key=jax.random.PRNGKey(0), sampler=old.get("sampler", "ddpm"))
     values = {"if_species_accuracy_min_over_species": m["tiny_if"]["species_accuracy_min"],
               "if_biased_standing_rate_min": min(m["tiny_if"]["biased_standing_rate"].values())}
     for k, v in values.items():
-        m["acceptance"][k] = {"value": v, "threshold": THRESHOLDS[k], "met": bool(v >= THRESHOLDS[k])}
+        threshold = ppriors.ACCEPTANCE_THRESHOLDS[k]
+        m["acceptance"][k] = {"value": v, "threshold": threshold, "met": bool(v >= threshold)}
     m["all_met"] = all(x["met"] for x in m["acceptance"].values())
     manifest["status"] = "trained" if m["all_met"] else "trial"
 
     rec = manifest["smoke_metrics"]
     with np.load(REPO / rec["file"]) as z:
         smoke = {k: z[k] for k in z.files}
-    rec["if_eps_mse"] = smoke_metrics(tiny, smoke)["if_eps_mse"]
+    rec["if_eps_mse"] = ppriors.smoke_metrics(tiny, smoke)["if_eps_mse"]
 
     manifest["training"]["tiny_if"] = {"command": a.command, "snapshot": str(a.snapshot),
-                                       "snapshot_note": json.loads((a.snapshot / _bundle.MANIFEST).read_text())["notes"][0],
+                                       "snapshot_note": json.loads((a.snapshot / ppriors.MANIFEST).read_text())["notes"][0],
                                        "fine_tuned_from": old_training}
-    manifest["notes"] = [a.note] + [n for n in manifest["notes"] if n.startswith("TRIAL")][:1] + [
-        n for n in manifest["notes"] if not n.startswith("TRIAL")]
-    if manifest["status"] == "trained":
-        manifest["notes"] = [n for n in manifest["notes"] if not n.startswith("TRIAL")]
-    write_json(manifest_path, manifest)
+    rest = [n for n in manifest["notes"] if not n.startswith(TRIAL) and n != a.note]
+    manifest["notes"] = [a.note] + ([] if manifest["status"] == "trained" else
+                                    [n for n in manifest["notes"] if n.startswith(TRIAL)][:1]) + rest
+    _write(a.bundle, manifest)
     print(json.dumps({"status": manifest["status"], "acceptance": {k: v["value"] for k, v in m["acceptance"].items()},
                       "if_eps_mse": rec["if_eps_mse"],
                       "species": {s: r["species_accuracy"] for s, r in m["tiny_if"]["per_species"].items()}}, indent=1))

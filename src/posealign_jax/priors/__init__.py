@@ -15,7 +15,8 @@ Public names, grouped:
 - Training and measuring (``experiments/train_*.py``, ``make_datasets.py``, ``eval_priors.py`` call these):
   ``DatasetsConfig``, ``make_datasets``; ``EvaluatorTrainConfig``, ``train_evaluator``; ``ClipTrainConfig``,
   ``train_clip``; ``DiffusionTrainConfig``, ``train_diffusion``, ``ddpm_step``, ``ddpm_sample``; ``EvalPriorsConfig``, ``eval_priors``,
-  ``if_sample_metrics``, ``prompt_for``.
+  ``if_sample_metrics``, ``smoke_metrics`` (a bundle's figures on the smoke set that the suite reproduces),
+  ``prompt_for``, ``ACCEPTANCE_THRESHOLDS`` (the held-out thresholds a "trained" bundle meets).
 """
 
 from . import data, world
@@ -32,7 +33,8 @@ from ._bundle import (
 )
 from ._datasets import DatasetsConfig
 from ._datasets import run as make_datasets
-from ._eval_priors import EvalPriorsConfig, if_sample_metrics, prompt_for
+from ._eval_priors import THRESHOLDS as ACCEPTANCE_THRESHOLDS
+from ._eval_priors import EvalPriorsConfig, if_sample_metrics, prompt_for, smoke_metrics
 from ._eval_priors import run as eval_priors
 from ._evaluator import (
     Evaluator,
@@ -62,7 +64,7 @@ __all__ = [
     # the world
     "data", "world",
     # training and measuring
-    "ClipTrainConfig", "DatasetsConfig", "DiffusionTrainConfig", "EvalPriorsConfig", "EvaluatorTrainConfig", "ddpm_sample", "ddpm_step",
-    "eval_priors", "if_sample_metrics", "make_datasets", "prompt_for", "train_clip", "train_diffusion",
-    "train_evaluator",
+    "ACCEPTANCE_THRESHOLDS", "ClipTrainConfig", "DatasetsConfig", "DiffusionTrainConfig", "EvalPriorsConfig", "EvaluatorTrainConfig",
+    "ddpm_sample", "ddpm_step", "eval_priors", "if_sample_metrics", "make_datasets", "prompt_for", "smoke_metrics",
+    "train_clip", "train_diffusion", "train_evaluator",
 ]
