@@ -31,7 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from PIL import Image
 
-from posealign_jax import cli, guidance as g, invert, priors, render, run
+from posealign_jax import cli, guidance as g, invert, pipeline, priors, render, run
 from posealign_jax.priors import classify, ddpm_sample, world
 
 NAME = "elephant-ref"
@@ -192,7 +192,8 @@ def table(c: InversionExperiment, results: dict) -> str:
             lines.append(f"| {label} | {r['elephant']:.3f} | " + ", ".join(f"{a} {v:.2f}" for a, v in sorted(r["judged_as"].items(), key=lambda x: -x[1])) + " |")
         lines.append("")
     if results.get("jobs"):
-        lines += ["The default job (sitting teddy bear, bundle settings), both prompts in one vmap:", "",
+        source = f"a {pipeline.DEFAULT_POSE} {pipeline.DEFAULT_SPECIES.replace('_', ' ')}"
+        lines += [f"The default job ({source}, bundle settings), both prompts in one vmap:", "",
                   "| seed | prompt | species acc. | P(elephant) | pose kept | voted species, pose | volume / sitting elephant | clean mesh (aspect / self-int. / volume) | CLIP score (its target) |",
                   "|---|---|---:|---:|---:|---|---:|---|---:|"]
         for seed, rows in sorted(results["jobs"].items()):
