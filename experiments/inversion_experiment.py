@@ -194,7 +194,7 @@ def table(c: InversionExperiment, results: dict) -> str:
     if results.get("jobs"):
         source = f"a {pipeline.DEFAULT_POSE} {pipeline.DEFAULT_SPECIES.replace('_', ' ')}"
         lines += [f"The default job ({source}, bundle settings), both prompts in one vmap:", "",
-                  "| seed | prompt | species acc. | P(elephant) | pose kept | voted species, pose | volume / sitting elephant | clean mesh (aspect / self-int. / volume) | CLIP score (its target) |",
+                  f"| seed | prompt | species acc. | P(elephant) | pose kept | voted species, pose | volume / {pipeline.DEFAULT_POSE} elephant | clean mesh (aspect / self-int. / volume) | CLIP score (its target) |",
                   "|---|---|---:|---:|---:|---|---:|---|---:|"]
         for seed, rows in sorted(results["jobs"].items()):
             for p, r in rows.items():
