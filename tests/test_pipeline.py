@@ -187,6 +187,37 @@ def test_bad_prompts_are_rejected(world):
         pl.embed_prompts(dataclasses.replace(world["priors"], clip=None), ["a pig"], config=world["config"])
 
 
+def test_negative_prompt_moves_only_the_unconditional_states_by_its_weight(world):
+    priors, config = world["priors"], world["config"]
+    plain = pl.embed_prompts(priors, PROMPTS, config=config)
+    neg = {w: pl.embed_prompts(priors, PROMPTS, config=dataclasses.replace(config, negative_prompt="a horse", negative_weight=w))
+           for w in (0.0, 0.25, 1.0)}
+    for e in neg.values():  # the prompts' own states, the reference's and CLIP's targets do not change
+        for name in ("cond", "reference", "clip_text", "clip_base"):
+            np.testing.assert_array_equal(np.asarray(getattr(e, name)), np.asarray(getattr(plain, name)), err_msg=name)
+    np.testing.assert_array_equal(np.asarray(neg[0.0].uncond), np.asarray(plain.uncond))
+    horse = pl.embed_prompts(priors, ["a horse"], config=config).cond[0]  # read with the suffix, as a prompt
+    np.testing.assert_allclose(np.asarray(neg[1.0].uncond), np.broadcast_to(np.asarray(horse), plain.uncond.shape), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(neg[0.25].uncond), 0.75 * np.asarray(plain.uncond) + 0.25 * np.asarray(neg[1.0].uncond),
+                               atol=1e-6)
+    assert np.abs(np.asarray(neg[1.0].uncond) - np.asarray(plain.uncond)).max() > 1e-3
+    for bad in (-0.1, 1.5, float("nan"), True):
+        with pytest.raises(ValueError, match="negative_weight"):
+            dataclasses.replace(config, negative_prompt="a horse", negative_weight=bad)
+
+
+def test_the_default_job_steers_away_from_its_source_species_and_a_given_mesh_from_nothing():
+    cfg, origin, unused = pl.resolve_config(pl.Job(), {"negative_weight": 0.25})
+    assert (cfg.negative_prompt, cfg.negative_weight) == ("a " + pl.DEFAULT_SPECIES, 0.25) and not unused
+    assert origin["negative_prompt"] == "default job" and origin["negative_weight"] == "recommended"
+    cfg, origin, _ = pl.resolve_config(pl.Job(mesh="mine.obj"), {})
+    assert (cfg.negative_prompt, cfg.negative_weight) == ("", 1.0) and origin["negative_weight"] == "preset"
+    cfg, origin, _ = pl.resolve_config(pl.Job(negative_prompt="", negative_weight=0.5), {"negative_weight": 0.25})
+    assert (cfg.negative_prompt, cfg.negative_weight) == ("", 0.5) and origin["negative_weight"] == "flag"
+    with pytest.raises(pl.JobError, match="negative_weight.*MANIFEST"):
+        pl.resolve_config(pl.Job(), {"negative_weight": 2.0})
+
+
 # --- zero steps ---------------------------------------------------------------------------------------------------
 
 

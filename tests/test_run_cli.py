@@ -217,7 +217,8 @@ def test_zero_steps_give_back_the_input_mesh(files, capsys):
     sds = ("--t-range", "0.1,0.5", "--reference-ratio", "0.25", "--sharing-bias", "1.5", "--stage2-lr", "1e-3",
            "--regularizer-weight", "7", "--rotation-weight", "40", "--stage1-lr", "3e-5", "--stage1-shrink-weight", "2",
            "--stage2-shrink-weight", "5", "--stage1-anisotropy-weight", "3", "--stage2-anisotropy-weight", "9",
-           "--reference-scale", "6", "--stage1-contact-weight", "4", "--stage2-contact-weight", "8")
+           "--reference-scale", "6", "--stage1-contact-weight", "4", "--stage2-contact-weight", "8",
+           "--negative-prompt", "a horse", "--negative-weight", "0.3")
     out2 = files["root"] / "zero_sds_flags"
     assert main(args_for(files["bundle"], files["mesh"], out2, *zero, *sds)) == 0
     rc = json.loads((out2 / "config.json").read_text())["settings"]["run_config"]
@@ -227,6 +228,9 @@ def test_zero_steps_give_back_the_input_mesh(files, capsys):
     assert s2["t_range"] == [0.1, 0.5] and s2["reference_ratio"] == 0.25 and s2["sharing"]["log_bias"] == 1.5
     assert s2["reference_scale"] == 6.0 and rc["stage1"]["contact_weight"] == 4.0 and s2["contact_weight"] == 8.0
     assert s2["learning_rate"] == 1e-3 and s2["regularizer_weight"] == 7.0 and s2["rotation_weight"] == 40.0
+    assert rc["negative_prompt"] == "a horse" and rc["negative_weight"] == 0.3
+    # a mesh of one's own has no negative prompt unless one is given
+    assert json.loads((out / "config.json").read_text())["settings"]["run_config"]["negative_prompt"] == ""
     # the folder policy on a folder this tool wrote: refused without a flag, replaced with --overwrite
     capsys.readouterr()
     assert main(args_for(files["bundle"], files["mesh"], out, *zero)) == 2
@@ -538,6 +542,10 @@ def _bad_cases(files, tmp_path):
         "region index out of range": (region("far.txt"), f"vertex {n_file} is out of range"),
         "empty region": (region("none.txt"), "the region is empty"),
         "region rings without a region": (["--mesh", mesh, "--model", bundle, "--region-rings", "3"], "applies with --region"),
+        "negative weight above 1": (["--mesh", mesh, "--model", bundle, "--negative-prompt", "a horse", "--negative-weight", "1.5"],
+                                    "--negative-weight 1.5: give a number in [0, 1]"),
+        "negative prompt of an unknown species": (["--mesh", mesh, "--model", bundle, "--negative-prompt", "a zebra"],
+                                                  "--negative-prompt:"),
     }
 
 
@@ -549,7 +557,8 @@ def _bad_cases(files, tmp_path):
                                   "blend part without text", "blend of an unknown species", "missing region file",
                                   "unreadable region file", "region of the wrong length", "region weight above 1",
                                   "non-finite region weight", "region index out of range", "empty region",
-                                  "region rings without a region"])
+                                  "region rings without a region", "negative weight above 1",
+                                  "negative prompt of an unknown species"])
 def test_bad_input_is_one_line_and_exit_2(case, files, tmp_path, capsys, no_shipped_tiny):
     argv, expected = _bad_cases(files, tmp_path)[case]
     out = tmp_path / "out"

@@ -94,6 +94,12 @@ def _parser() -> argparse.ArgumentParser:
         help="pose-aligned SDS: give the reference a guidance scale of its own, eps_u + S (eps_c - eps_u) + "
         "R (eps_c,ref - eps_c), with unshared eps_u and eps_c, instead of sharing in both CFG halves, where the "
         f"reference's effect largely cancels (default: {_PAPER} off, the paper's form)")
+    add("--negative-prompt", default=None, metavar="TEXT",
+        help="what the SDS stages' classifier-free guidance steers away from, e.g. the source's species; read with the "
+        "prompts' suffix; '' = none (default: 'a horse' for the embedded sitting horse, else none)")
+    add("--negative-weight", type=float, default=None, metavar="W",
+        help="how far CFG's unconditional branch moves toward --negative-prompt, in [0, 1]: its text states are "
+        f"(1 - W) T5('') + W T5(negative) (default: {_PAPER} 1)")
     add("--stage1-lr", type=float, default=None, metavar="LR",
         help=f"Stage I's Adam learning rate (default: {_PAPER} the paper's 2e-5)")
     add("--stage2-lr", type=float, default=None, metavar="LR",
@@ -160,7 +166,7 @@ def _parser() -> argparse.ArgumentParser:
 JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "resolution",
              "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "sharing_locality", "reference_scale", "stage1_lr", "stage2_lr",
              "regularizer_weight", "rotation_weight", "stage1_shrink_weight", "stage2_shrink_weight", "stage1_anisotropy_weight", "stage2_anisotropy_weight", "stage1_contact_weight", "stage2_contact_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
-             "evaluator_views", "dtype", "region", "region_rings", "concepts")
+             "evaluator_views", "dtype", "region", "region_rings", "concepts", "negative_prompt", "negative_weight")
 
 
 def job_from_args(args: argparse.Namespace) -> Job:

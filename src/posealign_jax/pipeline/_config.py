@@ -167,7 +167,11 @@ class RunConfig:
     Attributes:
       stage1: Stage I's config, or None to skip it. stage2: Stage II's config.
       prompt_suffix: appended to each prompt for the diffusion model (MeshUp's ", a 3d rendering").
-      negative_prompt: the unconditional prompt of CFG ("" as in DeepFloyd-IF).
+      negative_prompt: what CFG steers away from: its unconditional branch reads ``negative_prompt`` (with
+        ``prompt_suffix``, as the prompts are read) instead of the empty prompt; "" = the plain unconditional of
+        DeepFloyd-IF. Naming the source's species ("a horse") pushes each prompt away from what the mesh already is.
+      negative_weight: how far the unconditional branch moves toward ``negative_prompt``, in [0, 1]: its T5 states
+        are ``(1 - w) T5("") + w T5(negative_prompt)`` (1 = the negative prompt alone; no extra U-Net pass).
       base_prompt: the base prompt of the directional CLIP term and of ``reference_prompt="base"``.
       seed: per-prompt keys are ``fold_in(PRNGKey(seed), i)`` for prompt i.
     """
@@ -176,6 +180,7 @@ class RunConfig:
     stage2: Stage2Config = Stage2Config()
     prompt_suffix: str = ", a 3d rendering"
     negative_prompt: str = ""
+    negative_weight: float = 1.0
     base_prompt: str = ""
     seed: int = 0
 
@@ -186,6 +191,11 @@ class RunConfig:
             raise ValueError(f"RunConfig.stage2 must be a Stage2Config, got {type(self.stage2).__name__}")
         if not isinstance(self.seed, int):
             raise ValueError(f"RunConfig.seed must be an integer, got {self.seed!r}")
+        if not isinstance(self.negative_prompt, str):
+            raise ValueError(f"RunConfig.negative_prompt must be a string, got {self.negative_prompt!r}")
+        w = self.negative_weight
+        if isinstance(w, bool) or not isinstance(w, (int, float)) or not 0.0 <= float(w) <= 1.0:
+            raise ValueError(f"RunConfig.negative_weight must be a number in [0, 1], got {w!r}")
 
 
 def _presets() -> dict[str, RunConfig]:

@@ -127,7 +127,8 @@ def check_prompt_lengths(prompts: Sequence[str], priors: Priors, *, config: RunC
     """Every prompt fits the context of each text encoder that reads it (JobError saying how many tokens it has and
     which encoder's limit it passes): the diffusion model's T5 reads the prompt with ``config.prompt_suffix``, CLIP (of
     the loss and of the CLIP score) the prompt itself. A longer prompt would be cut off silently, e.g. before its species.
-    A placeholder counts as its concept's vectors (``concepts``); CLIP does not read a prompt that names a concept."""
+    A placeholder counts as its concept's vectors (``concepts``); CLIP does not read a prompt that names a concept.
+    ``config.negative_prompt`` is checked too: only the T5 reads it (CFG's unconditional branch)."""
     stages = [s for s in (config.stage1, config.stage2) if s is not None]
     readers = []  # (name, text suffix, token counter, limit)
     if any(s.uses_diffusion for s in stages):
@@ -145,6 +146,12 @@ def check_prompt_lengths(prompts: Sequence[str], priors: Priors, *, config: RunC
     for tok in clip_toks:
         readers.append(("the CLIP text encoder", "", lambda t, k=tok: 0 if placeholders(t) else _clip_token_count(k, t),
                         int(tok.max_length)))
+    neg = config.negative_prompt
+    if neg and readers and readers[0][0].startswith("the diffusion"):
+        name, suffix, count, limit = readers[0]
+        if (n := count(neg + suffix)) > limit:
+            raise JobError(f"--negative-prompt {neg!r} is too long: {n} tokens with the suffix {suffix!r} for {name}, "
+                           f"which reads at most {limit}; shorten it")
     for i, prompt in enumerate(prompts):
         for p in parse_prompt(prompt).texts:  # a blend's components are read one at a time
             over = []

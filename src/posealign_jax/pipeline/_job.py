@@ -49,13 +49,15 @@ from .. import priors as tiny_priors
 from .._io import jsonable, write_json
 from ._config import PRESETS, RunConfig, preset
 from ._folder import CHECKPOINTS, CONFIG, LOCK, REPORT, SOURCE, TOOL, claim_out, inspect_out, prompt_slugs
-from ._inputs import JobError, check_prompt_lengths, check_prompts, load_models, load_source, load_tiny_spec, needs
+from ._inputs import DEFAULT_SPECIES, JobError, check_prompt_lengths, check_prompts, load_models, load_source, load_tiny_spec, needs
 from ._priors import PromptEmbeddings, blended_clip_text, embed_prompts
 from ._prompts import BlendError, parse_prompt
 from ._report import ReportWarning, write_report
 
 FORMAT = 1
 DEFAULT_PROMPTS = ("a giraffe", "an elephant", "a dachshund")
+#: The default job's negative prompt: the embedded source's species (``Job.negative_prompt`` None with no ``mesh``).
+DEFAULT_NEGATIVE_PROMPT = "a " + DEFAULT_SPECIES
 STAGE_NAMES = {1: "Stage I", 2: "Stage II"}
 DTYPES = ("float32", "float16", "bfloat16")
 
@@ -97,6 +99,10 @@ class Job:
       concepts: ``(name, file)`` pairs (or a mapping): the concept file (``python -m posealign_jax.invert``) each
         ``<name>`` of the prompts stands for. Stage II reads such a prompt with the concept's T5 vectors, Stage I's
         CLIP loss (and the CLIP score) aims at the concept's reference image embedding.
+      negative_prompt: what the SDS stages' CFG steers away from (``RunConfig.negative_prompt``); None = the
+        default job's :data:`DEFAULT_NEGATIVE_PROMPT` (the embedded source's species) without ``mesh``, else "" (none).
+      negative_weight: how far CFG's unconditional branch moves toward the negative prompt, in [0, 1]
+        (``RunConfig.negative_weight``; None: the tiny bundle's recommendation, else 1).
     """
 
     mesh: str | os.PathLike | None = None
@@ -136,6 +142,8 @@ class Job:
     region: str | os.PathLike | None = None
     region_rings: int | None = None
     concepts: Sequence[tuple[str, str | os.PathLike]] = ()
+    negative_prompt: str | None = None
+    negative_weight: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "prompts", tuple(self.prompts))
@@ -192,7 +200,9 @@ RECOMMENDED_SETTINGS = (
     ("stage1_contact_weight", "stage1_contact_weight", (1,), "contact_weight", "always"),
     ("stage2_contact_weight", "stage2_contact_weight", (2,), "contact_weight", "always"),
 )
-RECOMMENDED_KEYS = tuple(dict.fromkeys(row[1] for row in RECOMMENDED_SETTINGS))
+#: Recommended settings of the whole run rather than of a stage: (Job field, MANIFEST key, RunConfig field).
+RECOMMENDED_RUN_SETTINGS = (("negative_weight", "negative_weight", "negative_weight"),)
+RECOMMENDED_KEYS = tuple(dict.fromkeys([row[1] for row in RECOMMENDED_SETTINGS] + [row[1] for row in RECOMMENDED_RUN_SETTINGS]))
 _APPLIES = {
     "always": lambda st: True,
     "diffusion": lambda st: st.uses_diffusion,
@@ -258,7 +268,21 @@ def resolve_config(job: Job, recommended: dict[str, Any]) -> tuple[RunConfig, di
         except ValueError as err:
             where = "the tiny bundle's recommended settings (MANIFEST.json)" if "recommended" in origin.values() else "the flags"
             raise JobError(f"{err} (from {where})") from None
-    config = dataclasses.replace(base, stage1=stages.get(1), stage2=stages[2], seed=job.seed)
+    run = {"negative_prompt": job.negative_prompt if job.negative_prompt is not None
+           else (DEFAULT_NEGATIVE_PROMPT if job.mesh is None else base.negative_prompt)}
+    origin["negative_prompt"] = "flag" if job.negative_prompt is not None else ("default job" if job.mesh is None else "preset")
+    for attr, key, field in RECOMMENDED_RUN_SETTINGS:
+        if getattr(job, attr) is not None:
+            origin[field], run[field] = "flag", getattr(job, attr)
+        elif recommended.get(key) is not None:
+            origin[field], run[field] = "recommended", recommended[key]
+        else:
+            origin[field], run[field] = "preset", getattr(base, field)
+    try:
+        config = dataclasses.replace(base, stage1=stages.get(1), stage2=stages[2], seed=job.seed, **run)
+    except ValueError as err:
+        where = "the tiny bundle's recommended settings (MANIFEST.json)" if origin.get("negative_weight") == "recommended" else "the flags"
+        raise JobError(f"{err} (from {where})") from None
     unused = sorted(k for k in recommended if k not in RECOMMENDED_KEYS)
     return config, origin, unused
 
@@ -308,6 +332,10 @@ def check_job(job: Job) -> None:
         v = getattr(job, attr)
         if v is not None and not _finite(v, ok):
             raise JobError(f"{flag} {v}: give {what}")
+    if job.negative_weight is not None and not _finite(job.negative_weight, lambda x: 0.0 <= x <= 1.0):
+        raise JobError(f"--negative-weight {job.negative_weight}: give a number in [0, 1]")
+    if job.negative_prompt is not None and not isinstance(job.negative_prompt, str):
+        raise JobError(f"--negative-prompt {job.negative_prompt!r}: give a text")
     if job.dtype not in DTYPES:
         raise JobError(f"--dtype {job.dtype!r}: choose one of {', '.join(DTYPES)}")
     if job.reference_ratio is not None and not 0.0 <= job.reference_ratio <= 1.0:
@@ -589,6 +617,11 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
     recommended = dict(models.tiny.recommended) if models.tiny is not None else {}
     config, origin, unused = resolve_config(job, recommended)
     concepts, concepts_desc = _load_concepts(job, models)
+    if config.negative_prompt and need_diffusion and bundle_root(job.model) is not None:
+        try:
+            tiny_priors.check_prompt(config.negative_prompt)
+        except ValueError as err:
+            raise JobError(f"--negative-prompt: {err}") from None
     check_prompt_lengths(prompts, models.priors, config=config, score_clip=models.score_clip, concepts=concepts)
     try:
         emb = embed_prompts(models.priors, prompts, config=config, concepts=concepts)

@@ -190,17 +190,22 @@ def embed_prompts(priors: Priors, prompts: Sequence[str], *, config: RunConfig =
         if priors.unet is None or priors.schedule is None:
             raise ValueError("embed_prompts: SDS guidance needs Priors.unet and Priors.schedule")
         n = len(flat)
+        negative = [config.negative_prompt + config.prompt_suffix] if config.negative_prompt else []
         states = _text_states(
             priors.text_encoder,
-            [t + config.prompt_suffix for t in flat] + [config.negative_prompt, config.base_prompt + config.prompt_suffix],
+            [t + config.prompt_suffix for t in flat] + ["", config.base_prompt + config.prompt_suffix] + negative,
             concepts,
         )
         if states.shape[-1] != priors.unet.config.text_dim:
             raise ValueError(
                 f"embed_prompts: text states have width {states.shape[-1]}, the U-Net takes {priors.unet.config.text_dim}"
             )
-        cond, uncond = per_prompt(states[:n]), np.repeat(states[n : n + 1], P, 0)
-        base = np.broadcast_to(states[n + 1 :] if K == 1 else states[n + 1 :][:, None], cond.shape)
+        empty = states[n : n + 1]
+        if negative:  # CFG's unconditional branch moved toward the negative prompt (RunConfig.negative_weight)
+            w = float(config.negative_weight)
+            empty = (1.0 - w) * empty + w * states[n + 2 : n + 3]
+        cond, uncond = per_prompt(states[:n]), np.repeat(empty, P, 0)
+        base = np.broadcast_to(states[n + 1 : n + 2] if K == 1 else states[n + 1 : n + 2][:, None], cond.shape)
         same = all(s.reference_prompt == "same" for s in stages if s.uses_diffusion)
         out.update(cond=jnp.asarray(cond), uncond=jnp.asarray(uncond), reference=jnp.asarray(cond if same else base))
     if any(s.guidance == "clip" for s in stages):
