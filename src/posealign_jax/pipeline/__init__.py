@@ -5,7 +5,7 @@ Public names, grouped:
 - The job (``_job.py``, ``_folder.py``, ``_inputs.py``): ``Job``, ``JobResult``, ``JobError``, ``run_job`` — a whole
   run into a folder (resume, checkpoints, the OUT lock, failed prompts, outputs, metrics; a tiny bundle's
   recommended settings applied); ``RECOMMENDED_SETTINGS``, ``resolve_config``; the default job's ``DEFAULT_PROMPTS``, ``DEFAULT_SPECIES``,
-  ``DEFAULT_POSE``, ``DEFAULT_FACES``; the folder's
+  ``DEFAULT_POSE``, ``DEFAULT_FACES``, ``DEFAULT_NEGATIVE_PROMPT``; the folder's
   names ``slugify``, ``prompt_slugs``, ``TOOL``, ``CONFIG``; models and meshes by spec ``load_models``,
   ``load_tiny_spec``, ``load_clip_spec``, ``load_source``.
 - Configurations (``_config.py``): ``RunConfig``, ``StageConfig``, ``Stage1Config``, ``Stage2Config``, ``preset``,
@@ -46,7 +46,7 @@ from ._drag import ADAM_LR, ANCHOR_TOLERANCE, HANDLE_TOLERANCE, DragConfig, Drag
 from ._drag_picture import drag_picture
 from ._folder import CONFIG, REPORT, TOOL, prompt_slugs, slugify
 from ._inputs import DEFAULT_FACES, DEFAULT_POSE, DEFAULT_SPECIES, JobError, load_clip_spec, load_models, load_source, load_tiny_spec
-from ._job import DEFAULT_PROMPTS, RECOMMENDED_SETTINGS, Job, JobResult, resolve_config, run_job
+from ._job import DEFAULT_NEGATIVE_PROMPT, DEFAULT_PROMPTS, RECOMMENDED_SETTINGS, Job, JobResult, resolve_config, run_job
 from ._outputs import grid_views, loss_plot, picture_radius, picture_settings, render_grid, turntable_gif
 from ._plan import ACCELERATORS, EFFICIENCY, PLAN_FILE, REFERENCE_MODELS, Accelerator, check_plan_target, format_plan, plan_job, write_plan
 from ._priors import Priors, PromptEmbeddings, blended_clip_text, embed_prompts, load_priors
@@ -79,7 +79,7 @@ from ._stage import _step as stage_step
 
 __all__ = [
     # the job
-    "CONFIG", "DEFAULT_FACES", "DEFAULT_POSE", "DEFAULT_PROMPTS", "DEFAULT_SPECIES", "RECOMMENDED_SETTINGS", "TOOL", "Job", "JobError", "JobResult", "load_clip_spec",
+    "CONFIG", "DEFAULT_FACES", "DEFAULT_NEGATIVE_PROMPT", "DEFAULT_POSE", "DEFAULT_PROMPTS", "DEFAULT_SPECIES", "RECOMMENDED_SETTINGS", "TOOL", "Job", "JobError", "JobResult", "load_clip_spec",
     "load_models", "load_source", "load_tiny_spec", "prompt_slugs", "resolve_config", "run_job", "slugify",
     # configurations
     "GUIDANCES", "PRESETS", "REGULARIZERS", "REPRESENTATIONS", "RunConfig", "Stage1Config", "Stage2Config",
