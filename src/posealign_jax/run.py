@@ -53,7 +53,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="python -m posealign_jax.run",
         description="Deform a mesh toward text prompts with PoseAlign: Stage I (Laplacian coordinates, CLIP loss) then "
         "Stage II (Jacobians, pose-aligned SDS), every prompt in one vmapped run. Without arguments: the embedded default "
-        "job, a sitting horse of the tiny world deformed toward 'a giraffe', 'an elephant' and 'a dachshund' with the tiny priors.",
+        "job, a sitting horse of the tiny world deformed toward 'a giraffe', 'an elephant' and 'a dachshund', steering away from 'a horse', with the tiny priors.",
         epilog="Settings: the preset's (the paper's) values, replaced by the tiny bundle's recommended run settings when the "
         "tiny priors are used, replaced by flags. Writes OUT/config.json, OUT/source.obj, OUT/checkpoints/ and per prompt "
         "OUT/<slug>/{mesh.obj, stage1.obj, renders.png, turntable.gif, loss.png, metrics.json, config.json}. "
