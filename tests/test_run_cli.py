@@ -546,6 +546,7 @@ def _bad_cases(files, tmp_path):
                                     "--negative-weight 1.5: give a number in [0, 1]"),
         "negative prompt of an unknown species": (["--mesh", mesh, "--model", bundle, "--negative-prompt", "a zebra"],
                                                   "--negative-prompt:"),
+        "negative prompt too long": (["--mesh", mesh, "--model", bundle, "--negative-prompt", "a pig " * 40], "is too long"),
     }
 
 
@@ -558,7 +559,7 @@ def _bad_cases(files, tmp_path):
                                   "unreadable region file", "region of the wrong length", "region weight above 1",
                                   "non-finite region weight", "region index out of range", "empty region",
                                   "region rings without a region", "negative weight above 1",
-                                  "negative prompt of an unknown species"])
+                                  "negative prompt of an unknown species", "negative prompt too long"])
 def test_bad_input_is_one_line_and_exit_2(case, files, tmp_path, capsys, no_shipped_tiny):
     argv, expected = _bad_cases(files, tmp_path)[case]
     out = tmp_path / "out"

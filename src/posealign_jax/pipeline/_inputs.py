@@ -135,9 +135,14 @@ def check_prompt_lengths(prompts: Sequence[str], priors: Priors, *, config: RunC
         encoder = getattr(priors.text_encoder, "t5", priors.text_encoder)  # the tiny priors wrap their T5
         tok = getattr(encoder, "tokenizer", None)
         if tok is not None:
-            readers.append(("the diffusion model's T5 text encoder", config.prompt_suffix,
-                            lambda t, k=tok: (token_count(k, t, concepts or {}) if placeholders(t) else _t5_token_count(k, t)),
-                            int(tok.max_length)))
+            t5 = ("the diffusion model's T5 text encoder", config.prompt_suffix,
+                  lambda t, k=tok: (token_count(k, t, concepts or {}) if placeholders(t) else _t5_token_count(k, t)),
+                  int(tok.max_length))
+            readers.append(t5)
+            neg, (name, suffix, count, limit) = config.negative_prompt, t5
+            if neg and (n := count(neg + suffix)) > limit:
+                raise JobError(f"--negative-prompt {neg!r} is too long: {n} tokens with the suffix {suffix!r} for {name}, "
+                               f"which reads at most {limit}; shorten it")
     clip_toks = []
     for clip in (priors.clip if any(s.guidance == "clip" for s in stages) else None, score_clip):
         tok = None if clip is None else clip.tokenizer
@@ -146,12 +151,6 @@ def check_prompt_lengths(prompts: Sequence[str], priors: Priors, *, config: RunC
     for tok in clip_toks:
         readers.append(("the CLIP text encoder", "", lambda t, k=tok: 0 if placeholders(t) else _clip_token_count(k, t),
                         int(tok.max_length)))
-    neg = config.negative_prompt
-    if neg and readers and readers[0][0].startswith("the diffusion"):
-        name, suffix, count, limit = readers[0]
-        if (n := count(neg + suffix)) > limit:
-            raise JobError(f"--negative-prompt {neg!r} is too long: {n} tokens with the suffix {suffix!r} for {name}, "
-                           f"which reads at most {limit}; shorten it")
     for i, prompt in enumerate(prompts):
         for p in parse_prompt(prompt).texts:  # a blend's components are read one at a time
             over = []
