@@ -5,7 +5,8 @@
 Parts, each written once into ``--out`` and skipped when its file exists (rerun to continue):
 
 1. ``refs/ref_*.png``: ``n_refs`` renders (32², white, the pipeline's camera distribution, key ``camera_seed``) of
-   one held-out elephant (``world.HELD_OUT.seed_start + reference_offset``, ``reference_pose``), and ``held_out/*.png``:
+   one held-out elephant (``world.HELD_OUT.seed_start + reference_offset``, ``reference_pose``: a world pose, or
+   ``"mixed"`` for the poses in turn), and ``held_out/*.png``:
    one render each of ``n_held_out`` other held-out elephants (the next seeds, the poses in turn).
 2. ``elephant-ref.safetensors``: ``python -m posealign_jax.invert`` on the references (``--steps``, ``--lr``,
    ``--init-word``, ``--seed``).
@@ -80,7 +81,12 @@ def make_images(c: InversionExperiment, out: Path, res: int) -> tuple[list[Path]
     if len(refs) == c.n_refs and len(held) == c.n_held_out:
         return refs, held
     start = world.HELD_OUT.seed_start
-    for i, im in enumerate(views("elephant", c.reference_pose, start + c.reference_offset, c.n_refs, key=c.camera_seed, resolution=res)):
+    if c.reference_pose == "mixed":  # the same individual and cameras, reference i in pose POSES[i % 3]
+        per_pose = {p: views("elephant", p, start + c.reference_offset, c.n_refs, key=c.camera_seed, resolution=res) for p in world.POSES}
+        ref_images = [per_pose[world.POSES[i % len(world.POSES)]][i] for i in range(c.n_refs)]
+    else:
+        ref_images = views("elephant", c.reference_pose, start + c.reference_offset, c.n_refs, key=c.camera_seed, resolution=res)
+    for i, im in enumerate(ref_images):
         save_png(out / "refs" / f"ref_{i}.png", im)
     for i in range(c.n_held_out):
         seed, pose = start + c.reference_offset + 1 + i, world.POSES[i % len(world.POSES)]

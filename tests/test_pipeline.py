@@ -218,6 +218,20 @@ def test_the_default_job_steers_away_from_its_source_species_and_a_given_mesh_fr
         pl.resolve_config(pl.Job(), {"negative_weight": 2.0})
 
 
+def test_a_stage_s_views_come_before_views_and_views_before_the_bundle():
+    rec = {"stage1_views": 4, "stage2_views": 4}
+    cfg, origin, _ = pl.resolve_config(pl.Job(), rec)
+    assert (cfg.stage1.views, cfg.stage2.views) == (4, 4) and origin["stage2.views"] == "recommended"
+    cfg, origin, _ = pl.resolve_config(pl.Job(views=2), rec)
+    assert (cfg.stage1.views, cfg.stage2.views) == (2, 2) and origin["stage1.views"] == origin["stage2.views"] == "flag"
+    cfg, origin, _ = pl.resolve_config(pl.Job(views=2, stage2_views=8), rec)
+    assert (cfg.stage1.views, cfg.stage2.views) == (2, 8)
+    cfg, origin, _ = pl.resolve_config(pl.Job(stage1_views=6), rec)
+    assert (cfg.stage1.views, cfg.stage2.views) == (6, 4) and origin["stage2.views"] == "recommended"
+    with pytest.raises(pl.JobError, match="--stage1-views: preset 'meshup' has no Stage I"):
+        pl.resolve_config(pl.Job(preset="meshup", stage1_views=2), rec)
+
+
 # --- zero steps ---------------------------------------------------------------------------------------------------
 
 

@@ -522,6 +522,9 @@ def _bad_cases(files, tmp_path):
         "tiny priors absent": (["--mesh", mesh], "have not been trained/shipped yet"),
         "too many devices": (["--mesh", mesh, "--model", bundle, "--devices", "64"], "device"),
         "zero views": (["--mesh", mesh, "--model", bundle, "--views", "0"], "--views"),
+        "zero Stage II views": (["--mesh", mesh, "--model", bundle, "--stage2-views", "0"], "--stage2-views 0: give a positive integer"),
+        "Stage I views without a Stage I": (["--mesh", mesh, "--model", bundle, "--preset", "meshup", "--stage1-views", "2"],
+                                            "--stage1-views: preset 'meshup' has no Stage I"),
         "preset without Stage I": (["--mesh", mesh, "--model", bundle, "--preset", "meshup", "--stage1-steps", "3"], "no Stage I"),
         "unknown preset": (["--preset", "nope"], "invalid choice"),
         "reversed t range": (["--mesh", mesh, "--model", bundle, "--t-range", "0.9,0.1"], "LO <= HI"),
@@ -552,6 +555,7 @@ def _bad_cases(files, tmp_path):
 
 @pytest.mark.parametrize("case", ["missing mesh", "unreadable mesh", "empty prompt", "unknown species", "weights folder without weights",
                                   "corrupted bundle", "bad CLIP folder", "tiny priors absent", "too many devices", "zero views",
+                                  "zero Stage II views", "Stage I views without a Stage I",
                                   "preset without Stage I", "unknown preset", "reversed t range", "reference ratio above 1",
                                   "zero learning rate", "negative Stage I learning rate", "negative regulariser weight",
                                   "negative reference scale", "negative blend weight", "NaN blend weight",
@@ -574,7 +578,7 @@ def test_help_names_every_option_and_its_default(capsys):
     assert main(["--help"]) == 0
     text = capsys.readouterr().out
     for flag in ("--mesh", "--prompt", "--out", "--preset", "--model", "--clip", "--stage1-steps", "--stage2-steps", "--views",
-                 "--resolution", "--seed", "--resume", "--overwrite", "--up", "--devices"):
+                 "--stage1-views", "--stage2-views", "--resolution", "--seed", "--resume", "--overwrite", "--up", "--devices"):
         assert flag in text, flag
     assert "--stop-after" not in text and "(default: runs/default)" in text and "the paper's 800" in text
 

@@ -76,6 +76,8 @@ def _parser() -> argparse.ArgumentParser:
     add("--stage1-steps", type=int, default=None, metavar="N", help=f"Stage I steps (default: {_PAPER} the paper's 200)")
     add("--stage2-steps", type=int, default=None, metavar="N", help=f"Stage II steps (default: {_PAPER} the paper's 800)")
     add("--views", type=int, default=None, metavar="N", help=f"cameras per step in both stages (default: {_PAPER} 8)")
+    add("--stage1-views", type=int, default=None, metavar="N", help="Stage I's cameras per step, before --views (default: --views)")
+    add("--stage2-views", type=int, default=None, metavar="N", help="Stage II's cameras per step, before --views (default: --views)")
     add("--resolution", type=int, default=None, metavar="PX",
         help=f"render size of both stages (default: {_PAPER} each model's input size)")
     add("--guidance-scale", type=float, default=None, metavar="S",
@@ -163,7 +165,7 @@ def _parser() -> argparse.ArgumentParser:
 
 
 #: flags that are Job fields of the same name (the rest: prompts' default, --out, --resume/--overwrite, --quiet).
-JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "resolution",
+JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "stage1_views", "stage2_views", "resolution",
              "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "sharing_locality", "reference_scale", "stage1_lr", "stage2_lr",
              "regularizer_weight", "rotation_weight", "stage1_shrink_weight", "stage2_shrink_weight", "stage1_anisotropy_weight", "stage2_anisotropy_weight", "stage1_contact_weight", "stage2_contact_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
              "evaluator_views", "dtype", "region", "region_rings", "concepts", "negative_prompt", "negative_weight")

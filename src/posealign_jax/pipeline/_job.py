@@ -76,7 +76,8 @@ class Job:
         DeepFloyd-IF pipeline root. clip: CLIP of the Stage I loss: ``"tiny"`` (the tiny bundle's: ``model``'s when
         it is one, else the shipped one), a tiny bundle folder, or a transformers CLIP snapshot folder.
       seed: prompt i of stage n uses ``fold_in(fold_in(PRNGKey(seed), n), i)``. up: the mesh file's up axis.
-      stage1_steps, stage2_steps: Adam steps. views: cameras per step (both stages). resolution: render size.
+      stage1_steps, stage2_steps: Adam steps. views: cameras per step (both stages). stage1_views, stage2_views:
+        one stage's cameras per step, before ``views``. resolution: render size.
       guidance_scale, t_range, reference_ratio, sharing_bias: the SDS stages' CFG scale, timestep fractions
         (lo, hi), reference noise ratio and log-bias on the reference's keys. sharing_locality: σ of the spatial
         prior on the reference's keys (``models.Sharing.locality``), in image widths. reference_scale: the
@@ -115,6 +116,8 @@ class Job:
     stage1_steps: int | None = None
     stage2_steps: int | None = None
     views: int | None = None
+    stage1_views: int | None = None
+    stage2_views: int | None = None
     resolution: int | None = None
     guidance_scale: float | None = None
     t_range: tuple[float, float] | None = None
@@ -180,8 +183,8 @@ class JobResult:
 RECOMMENDED_SETTINGS = (
     ("stage1_steps", "stage1_steps", (1,), "steps", "always"),
     ("stage2_steps", "stage2_steps", (2,), "steps", "always"),
-    ("views", "stage1_views", (1,), "views", "always"),
-    ("views", "stage2_views", (2,), "views", "always"),
+    ("stage1_views", "stage1_views", (1,), "views", "always"),
+    ("stage2_views", "stage2_views", (2,), "views", "always"),
     ("resolution", "resolution", (1, 2), "resolution", "always"),
     ("guidance_scale", "guidance_scale", (1, 2), "guidance_scale", "diffusion"),
     ("t_range", "t_range", (1, 2), "t_range", "diffusion"),
@@ -200,6 +203,8 @@ RECOMMENDED_SETTINGS = (
     ("stage1_contact_weight", "stage1_contact_weight", (1,), "contact_weight", "always"),
     ("stage2_contact_weight", "stage2_contact_weight", (2,), "contact_weight", "always"),
 )
+#: Job fields that fall back on another when None (a stage's views on ``views``).
+_FALLBACK = {"stage1_views": "views", "stage2_views": "views"}
 #: Recommended settings of the whole run rather than of a stage: (Job field, MANIFEST key, RunConfig field).
 RECOMMENDED_RUN_SETTINGS = (("negative_weight", "negative_weight", "negative_weight"),)
 RECOMMENDED_KEYS = tuple(dict.fromkeys([row[1] for row in RECOMMENDED_SETTINGS] + [row[1] for row in RECOMMENDED_RUN_SETTINGS]))
@@ -242,14 +247,17 @@ def resolve_config(job: Job, recommended: dict[str, Any]) -> tuple[RunConfig, di
     for n in (1, 2):
         st = getattr(base, f"stage{n}")
         if st is None:
-            if getattr(job, f"stage{n}_steps") is not None:
-                raise JobError(f"--stage{n}-steps: preset {job.preset!r} has no {STAGE_NAMES[n]}")
+            for what in ("steps", "views"):
+                if getattr(job, f"stage{n}_{what}") is not None:
+                    raise JobError(f"--stage{n}-{what}: preset {job.preset!r} has no {STAGE_NAMES[n]}")
             continue
         changes = {}
         for attr, key, which, field, applies in RECOMMENDED_SETTINGS:
             if n not in which:
                 continue
             given = getattr(job, attr)
+            if given is None and attr in _FALLBACK:
+                given = getattr(job, _FALLBACK[attr])
             if not _APPLIES[applies](st):
                 if given is not None and applies in _REFUSED:
                     raise JobError(_REFUSED[applies].format(preset=job.preset))
@@ -305,10 +313,10 @@ def check_job(job: Job) -> None:
         v = getattr(job, name)
         if v is not None and v < 0:
             raise JobError(f"--{name.replace('_', '-')} {v}: give a non-negative number of steps")
-    for name in ("views", "resolution"):
+    for name in ("views", "stage1_views", "stage2_views", "resolution"):
         v = getattr(job, name)
         if v is not None and v < 1:
-            raise JobError(f"--{name} {v}: give a positive integer")
+            raise JobError(f"--{name.replace('_', '-')} {v}: give a positive integer")
     if job.checkpoint_every < 0 or job.score_views < 0 or job.evaluator_views < 0:
         raise JobError("--checkpoint-every, --score-views and --evaluator-views must be non-negative")
     if job.picture_size < 16 or job.turntable_frames < 1:
@@ -594,8 +602,9 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
     prompts = list(job.prompts)
     mode, previous = inspect_out(out, overwrite=overwrite, resume=resume)
     base = preset(job.preset)
-    if base.stage1 is None and job.stage1_steps is not None:
-        raise JobError(f"--stage1-steps: preset {job.preset!r} has no Stage I")
+    for what in ("steps", "views"):
+        if base.stage1 is None and getattr(job, f"stage1_{what}") is not None:
+            raise JobError(f"--stage1-{what}: preset {job.preset!r} has no Stage I")
     need_diffusion, need_clip = needs(base)
     bundle_root = tiny_priors.bundle_root
     tiny_used = (need_diffusion and bundle_root(job.model) is not None) or (
