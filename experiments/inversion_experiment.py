@@ -9,7 +9,7 @@ Parts, each written once into ``--out`` and skipped when its file exists (rerun 
    ``"mixed"`` for the poses in turn), and ``held_out/*.png``:
    one render each of ``n_held_out`` other held-out elephants (the next seeds, the poses in turn).
 2. ``elephant-ref.safetensors``: ``python -m posealign_jax.invert`` on the references (``--steps``, ``--lr``,
-   ``--init-word``, ``--seed``).
+   ``--init-word``, ``--vectors``, ``--seed``).
 3. ``loss.json``: the ε-MSE of "a <elephant-ref>, a 3d rendering" with the learned vector, with the initial vector (the
    init word's embedding) and of the words "an elephant, a 3d rendering", on the held-out renders and on the
    references, at the same ``loss_draws`` (t, ε) per image for all three.
@@ -51,6 +51,7 @@ class InversionExperiment:
     steps: int = 500
     lr: float = 5e-3
     init_word: str = "animal"
+    vectors: int = 2  # with one, the tiny IF's samples are judged elephant less often than the word's (RESULTS.md)
     seed: int = 0
     loss_draws: int = 32
     samples: int = 32
@@ -229,7 +230,7 @@ def main(argv=None) -> int:
     if not concept_file.is_file():
         argv_inv = [a for p in refs for a in ("--image", str(p))] + [
             "--name", NAME, "--out", str(concept_file), "--model", config.bundle, "--steps", str(config.steps), "--lr",
-            str(config.lr), "--init-word", config.init_word, "--seed", str(config.seed)]
+            str(config.lr), "--init-word", config.init_word, "--vectors", str(config.vectors), "--seed", str(config.seed)]
         print("python -m posealign_jax.invert " + " ".join(argv_inv), flush=True)
         assert invert.main(argv_inv) == 0
     concept = g.load_concept(concept_file)
