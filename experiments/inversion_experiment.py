@@ -51,7 +51,7 @@ class InversionExperiment:
     steps: int = 500
     lr: float = 5e-3
     init_word: str = "animal"
-    vectors: int = 2  # with one, the tiny IF's samples are judged elephant less often than the word's (RESULTS.md)
+    vectors: int = 3  # with fewer, the default job moves toward elephant less than with the word (RESULTS.md)
     seed: int = 0
     loss_draws: int = 32
     samples: int = 32

@@ -125,18 +125,43 @@ def full_attention_unet(unet):
     return dataclasses.replace(fresh, params=flax.core.freeze(flax.traverse_util.unflatten_dict(out)))
 
 
-def draw_pair(r: np.random.Generator, data: dict, *, with_index: bool = False):
+def draw_pair(r: np.random.Generator, data: dict, *, with_index: bool = False, weights: dict | None = None):
     """(species A, pose, A's render, the reference's render): a (species, training pose) of ``data``, another species
     B with that pose, and view j of individual i of both. View j of individual i has the same camera in every
     species and pose (``render_set``), so the pair shares its layout; another individual would be another camera.
-    ``with_index`` also returns (i, j)."""
-    sp, pose = sorted(data)[r.integers(len(data))]
+    ``with_index`` also returns (i, j). ``weights``: {(species, pose): w} for A's draw, 1 where absent (None: uniform,
+    the draw every earlier run made)."""
+    keys = sorted(data)
+    if weights:
+        w = np.array([weights.get(k, 1.0) for k in keys], np.float64)
+        sp, pose = keys[r.choice(len(keys), p=w / w.sum())]
+    else:
+        sp, pose = keys[r.integers(len(keys))]
     others = [s for s in world.SPECIES if s != sp and (s, pose) in data]
     ref_sp = others[r.integers(len(others))]
     n_seeds, views = data[(sp, pose)].shape[:2]
     i, j = r.integers(n_seeds), r.integers(views)
     pair = (sp, pose, data[(sp, pose)][i, j], data[(ref_sp, pose)][i, j])
     return pair + (i, j) if with_index else pair
+
+
+def _pair_weights(items: list[str], data: dict, p: argparse.ArgumentParser) -> dict:
+    """``["species:pose=w", ...]`` as {(species, pose): w}; every pair must be one of ``data``'s and w > 0."""
+    out = {}
+    for item in items:
+        key, _, w = item.partition("=")
+        sp, _, pose = key.partition(":")
+        try:
+            weight = float(w)
+        except ValueError:
+            p.error(f"--pair-weights {item!r}: the weight after '=' must be a number")
+        if (sp, pose) not in data:
+            p.error(f"--pair-weights {item!r}: ({sp}, {pose}) is not a training pair; they are "
+                    + ", ".join(f"{s}:{q}" for s, q in sorted(data)))
+        if not weight > 0:
+            p.error(f"--pair-weights {item!r}: the weight must be positive")
+        out[(sp, pose)] = weight
+    return out
 
 
 def _save(path: Path, tree) -> None:
@@ -203,6 +228,9 @@ def main(argv=None) -> int:
     p.add_argument("--eval-species", nargs="+", default=["pig", "horse", "giraffe"])
     p.add_argument("--eval-bias", nargs="+", default=["none", "0", "2"],
                    help="sharing rows: 'none', a log-bias B, or 'dual:B:S' (log-bias B with a reference guidance scale S)")
+    p.add_argument("--pair-weights", nargs="+", default=[], metavar="SPECIES:POSE=W",
+                   help="weight of a (species, training pose) in the draw of a batch's targets (1 where not named), e.g. "
+                        "dachshund:sitting=3: the prior then sees that species in that pose W times as often")
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--eval-n", type=int, default=16)
     p.add_argument("--eval-cfg", type=float, default=7.5, help="CFG scale of the sharing-while-sampling rows")
@@ -248,6 +276,7 @@ def main(argv=None) -> int:
         unet = with_attention_positions(unet)
     res = int(evaluator.config.resolution)
     data = _data(a, res)
+    pair_weights = _pair_weights(a.pair_weights, data, p)
     caps = {sp: list(world.captions_for(sp)) for sp in world.SPECIES}
     ids, mask = t5.tokenize([c for sp in world.SPECIES for c in caps[sp]] + [""])
     states = np.asarray(t5.encode(ids, mask))
@@ -259,7 +288,7 @@ def main(argv=None) -> int:
         r = np.random.default_rng([a.data_seed, step])
         x, xr, txt = [], [], []
         for _ in range(a.batch):
-            sp, pose, xi, xri = draw_pair(r, data)
+            sp, pose, xi, xri = draw_pair(r, data, weights=pair_weights)
             if a.flip and r.random() < 0.5:
                 xi, xri = xi[:, ::-1], xri[:, ::-1]
             x.append(xi)
