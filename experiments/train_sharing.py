@@ -146,7 +146,7 @@ def draw_pair(r: np.random.Generator, data: dict, *, with_index: bool = False, w
 
 
 def _pair_weights(items: list[str], data: dict, p: argparse.ArgumentParser) -> dict:
-    """``["species:pose=w", ...]`` as {(species, pose): w}; every pair must be one of ``data``'s and w > 0."""
+    """``["species:pose=w", ...]`` as {(species, pose): w}; every pair must be one of ``data``'s and w finite, > 0."""
     out = {}
     for item in items:
         key, _, w = item.partition("=")
@@ -158,8 +158,8 @@ def _pair_weights(items: list[str], data: dict, p: argparse.ArgumentParser) -> d
         if (sp, pose) not in data:
             p.error(f"--pair-weights {item!r}: ({sp}, {pose}) is not a training pair; they are "
                     + ", ".join(f"{s}:{q}" for s, q in sorted(data)))
-        if not weight > 0:
-            p.error(f"--pair-weights {item!r}: the weight must be positive")
+        if not (weight > 0 and np.isfinite(weight)):
+            p.error(f"--pair-weights {item!r}: the weight must be a positive finite number")
         out[(sp, pose)] = weight
     return out
 
