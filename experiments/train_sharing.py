@@ -145,8 +145,10 @@ def draw_pair(r: np.random.Generator, data: dict, *, with_index: bool = False, w
     return pair + (i, j) if with_index else pair
 
 
-def _pair_weights(items: list[str], data: dict, p: argparse.ArgumentParser) -> dict:
-    """``["species:pose=w", ...]`` as {(species, pose): w}; every pair must be one of ``data``'s and w finite, > 0."""
+def _pair_weights(items: list[str], p: argparse.ArgumentParser) -> dict:
+    """``["species:pose=w", ...]`` as {(species, pose): w}; every pair must be a training pair (those ``render_set``
+    renders) and w finite, > 0. Checked before the renders are made."""
+    data = {(sp, pose) for sp in world.SPECIES for pose in world.PRIOR_TRAIN.poses_of(sp)}
     out = {}
     for item in items:
         key, _, w = item.partition("=")
@@ -275,8 +277,8 @@ def main(argv=None) -> int:
     elif a.positions:
         unet = with_attention_positions(unet)
     res = int(evaluator.config.resolution)
+    pair_weights = _pair_weights(a.pair_weights, p)
     data = _data(a, res)
-    pair_weights = _pair_weights(a.pair_weights, data, p)
     caps = {sp: list(world.captions_for(sp)) for sp in world.SPECIES}
     ids, mask = t5.tokenize([c for sp in world.SPECIES for c in caps[sp]] + [""])
     states = np.asarray(t5.encode(ids, mask))
