@@ -148,7 +148,7 @@ def draw_pair(r: np.random.Generator, data: dict, *, with_index: bool = False, w
 def _pair_weights(items: list[str], p: argparse.ArgumentParser) -> dict:
     """``["species:pose=w", ...]`` as {(species, pose): w}; every pair must be a training pair (those ``render_set``
     renders) and w finite, > 0. Checked before the renders are made."""
-    data = {(sp, pose) for sp in world.SPECIES for pose in world.PRIOR_TRAIN.poses_of(sp)}
+    pairs = {(sp, pose) for sp in world.SPECIES for pose in world.PRIOR_TRAIN.poses_of(sp)}
     out = {}
     for item in items:
         key, _, w = item.partition("=")
@@ -157,9 +157,9 @@ def _pair_weights(items: list[str], p: argparse.ArgumentParser) -> dict:
             weight = float(w)
         except ValueError:
             p.error(f"--pair-weights {item!r}: the weight after '=' must be a number")
-        if (sp, pose) not in data:
+        if (sp, pose) not in pairs:
             p.error(f"--pair-weights {item!r}: ({sp}, {pose}) is not a training pair; they are "
-                    + ", ".join(f"{s}:{q}" for s, q in sorted(data)))
+                    + ", ".join(f"{s}:{q}" for s, q in sorted(pairs)))
         if not (weight > 0 and np.isfinite(weight)):
             p.error(f"--pair-weights {item!r}: the weight must be a positive finite number")
         out[(sp, pose)] = weight
@@ -251,6 +251,7 @@ def main(argv=None) -> int:
                         "python -m posealign_jax.run --model DIR, while the run goes on in another process")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
+    pair_weights = _pair_weights(a.pair_weights, p)
     if a.out.exists() and not (a.resume or a.eval_only or a.eval_paired or a.snapshot):
         p.error(f"{a.out} exists (pass --resume to continue it)")
     if a.snapshot is not None:
@@ -277,7 +278,6 @@ def main(argv=None) -> int:
     elif a.positions:
         unet = with_attention_positions(unet)
     res = int(evaluator.config.resolution)
-    pair_weights = _pair_weights(a.pair_weights, p)
     data = _data(a, res)
     caps = {sp: list(world.captions_for(sp)) for sp in world.SPECIES}
     ids, mask = t5.tokenize([c for sp in world.SPECIES for c in caps[sp]] + [""])
