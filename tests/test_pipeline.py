@@ -232,6 +232,23 @@ def test_a_stage_s_views_come_before_views_and_views_before_the_bundle():
         pl.resolve_config(pl.Job(preset="meshup", stage1_views=2), rec)
 
 
+def test_stage1_s_directional_term_starts_from_the_base_prompt_the_default_job_s_source_by_default():
+    cfg, origin, _ = pl.resolve_config(pl.Job(), {})
+    assert cfg.stage1.directional_weight == 0 and cfg.base_prompt == ""  # off: the default job's text batch unchanged
+    cfg, origin, _ = pl.resolve_config(pl.Job(stage1_directional_weight=0.5), {})
+    assert (cfg.stage1.directional_weight, cfg.base_prompt) == (0.5, pl.DEFAULT_NEGATIVE_PROMPT)
+    assert origin["stage1.directional_weight"] == "flag" and origin["base_prompt"] == "default job"
+    assert cfg.stage2.directional_weight == 0  # Stage I's only
+    cfg, origin, _ = pl.resolve_config(pl.Job(mesh="mine.obj", base_prompt="a pig"), {"stage1_directional_weight": 1.0})
+    assert (cfg.stage1.directional_weight, cfg.base_prompt) == (1.0, "a pig") and origin["stage1.directional_weight"] == "recommended"
+    with pytest.raises(pl.JobError, match="--stage1-directional-weight: give --base-prompt TEXT"):
+        pl.resolve_config(pl.Job(mesh="mine.obj", stage1_directional_weight=1.0), {})
+    with pytest.raises(pl.JobError, match="--stage1-directional-weight: give --base-prompt TEXT"):
+        pl.resolve_config(pl.Job(mesh="mine.obj", stage1_directional_weight=1.0, base_prompt="  "), {})
+    with pytest.raises(pl.JobError, match="--stage1-directional-weight: preset 'meshup' has no Stage I"):
+        pl.resolve_config(pl.Job(preset="meshup", stage1_directional_weight=1.0), {})
+
+
 # --- zero steps ---------------------------------------------------------------------------------------------------
 
 

@@ -550,6 +550,12 @@ def _bad_cases(files, tmp_path):
         "negative prompt of an unknown species": (["--mesh", mesh, "--model", bundle, "--negative-prompt", "a zebra"],
                                                   "--negative-prompt:"),
         "negative prompt too long": (["--mesh", mesh, "--model", bundle, "--negative-prompt", "a pig " * 40], "is too long"),
+        "directional term without a base prompt": (["--mesh", mesh, "--model", bundle, "--stage1-directional-weight", "1"],
+                                                   "--stage1-directional-weight: give --base-prompt TEXT"),
+        "negative directional weight": (["--mesh", mesh, "--model", bundle, "--stage1-directional-weight", "-1", "--base-prompt", "a pig"],
+                                        "--stage1-directional-weight -1.0: give a non-negative number"),
+        "base prompt of an unknown species": (["--mesh", mesh, "--model", bundle, "--stage1-directional-weight", "1",
+                                               "--base-prompt", "a zebra"], "--base-prompt:"),
     }
 
 
@@ -563,7 +569,9 @@ def _bad_cases(files, tmp_path):
                                   "unreadable region file", "region of the wrong length", "region weight above 1",
                                   "non-finite region weight", "region index out of range", "empty region",
                                   "region rings without a region", "negative weight above 1",
-                                  "negative prompt of an unknown species", "negative prompt too long"])
+                                  "negative prompt of an unknown species", "negative prompt too long",
+                                  "directional term without a base prompt", "negative directional weight",
+                                  "base prompt of an unknown species"])
 def test_bad_input_is_one_line_and_exit_2(case, files, tmp_path, capsys, no_shipped_tiny):
     argv, expected = _bad_cases(files, tmp_path)[case]
     out = tmp_path / "out"
@@ -578,7 +586,7 @@ def test_help_names_every_option_and_its_default(capsys):
     assert main(["--help"]) == 0
     text = capsys.readouterr().out
     for flag in ("--mesh", "--prompt", "--out", "--preset", "--model", "--clip", "--stage1-steps", "--stage2-steps", "--views",
-                 "--stage1-views", "--stage2-views", "--resolution", "--seed", "--resume", "--overwrite", "--up", "--devices"):
+                 "--stage1-views", "--stage2-views", "--resolution", "--seed", "--resume", "--overwrite", "--up", "--devices", "--stage1-directional-weight", "--base-prompt"):
         assert flag in text, flag
     assert "--stop-after" not in text and "(default: runs/default)" in text and "the paper's 800" in text
 

@@ -102,6 +102,12 @@ def _parser() -> argparse.ArgumentParser:
     add("--negative-weight", type=float, default=None, metavar="W",
         help="how far CFG's unconditional branch moves toward --negative-prompt, in [0, 1]: its text states are "
         f"(1 - W) T5('') + W T5(negative) (default: {_PAPER} 1)")
+    add("--stage1-directional-weight", type=float, default=None, metavar="W",
+        help="weight of TextDeformer's directional CLIP term in Stage I: the change of the renders' CLIP embedding from "
+        f"the source's is aimed along the text direction from --base-prompt to the prompt (default: {_PAPER} 0 = off)")
+    add("--base-prompt", default=None, metavar="TEXT",
+        help="what the source mesh is, e.g. 'a horse': the start of the directional term's text direction (default: "
+        "'a horse' for the embedded sitting horse, else none; needed with --stage1-directional-weight)")
     add("--stage1-lr", type=float, default=None, metavar="LR",
         help=f"Stage I's Adam learning rate (default: {_PAPER} the paper's 2e-5)")
     add("--stage2-lr", type=float, default=None, metavar="LR",
@@ -167,7 +173,8 @@ def _parser() -> argparse.ArgumentParser:
 #: flags that are Job fields of the same name (the rest: prompts' default, --out, --resume/--overwrite, --quiet).
 JOB_FLAGS = ("mesh", "preset", "model", "clip", "seed", "up", "stage1_steps", "stage2_steps", "views", "stage1_views", "stage2_views", "resolution",
              "guidance_scale", "t_range", "reference_ratio", "sharing_bias", "sharing_locality", "reference_scale", "stage1_lr", "stage2_lr",
-             "regularizer_weight", "rotation_weight", "stage1_shrink_weight", "stage2_shrink_weight", "stage1_anisotropy_weight", "stage2_anisotropy_weight", "stage1_contact_weight", "stage2_contact_weight", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
+             "regularizer_weight", "rotation_weight", "stage1_shrink_weight", "stage2_shrink_weight", "stage1_anisotropy_weight", "stage2_anisotropy_weight", "stage1_contact_weight", "stage2_contact_weight",
+             "stage1_directional_weight", "base_prompt", "devices", "checkpoint_every", "picture_size", "turntable_frames", "score_views",
              "evaluator_views", "dtype", "region", "region_rings", "concepts", "negative_prompt", "negative_weight")
 
 

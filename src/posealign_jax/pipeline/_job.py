@@ -86,7 +86,12 @@ class Job:
         rate and regulariser weights. stage1_shrink_weight, stage2_shrink_weight: each stage's shrink regulariser
         (``StageConfig.shrink_weight``). stage1_anisotropy_weight, stage2_anisotropy_weight: each stage's anisotropy
         regulariser (``StageConfig.anisotropy_weight``). stage1_contact_weight, stage2_contact_weight: each stage's
-        contact regulariser (``StageConfig.contact_weight``).
+        contact regulariser (``StageConfig.contact_weight``). stage1_directional_weight: the weight of
+        TextDeformer's directional CLIP term in Stage I (``StageConfig.directional_weight``; 0 = off): the change of
+        the renders' CLIP embedding from the source's is aimed along the text direction from ``base_prompt`` to the
+        prompt.
+      base_prompt: what the source is ("a horse"), the directional term's start (``RunConfig.base_prompt``); None =
+        the default job's :data:`DEFAULT_NEGATIVE_PROMPT` without ``mesh`` when the directional term is on, else "".
       devices: shard the prompts over this many devices, or ``"all"``; None = one device.
       checkpoint_every: write OUT/checkpoints every N steps (and at each stage's end).
       picture_size, turntable_frames: pixels per view of renders.png/turntable.gif, and the GIF's frames.
@@ -135,6 +140,8 @@ class Job:
     stage2_anisotropy_weight: float | None = None
     stage1_contact_weight: float | None = None
     stage2_contact_weight: float | None = None
+    stage1_directional_weight: float | None = None
+    base_prompt: str | None = None
     devices: int | str | None = None
     checkpoint_every: int = 25
     picture_size: int = 192
@@ -202,6 +209,7 @@ RECOMMENDED_SETTINGS = (
     ("stage2_anisotropy_weight", "stage2_anisotropy_weight", (2,), "anisotropy_weight", "always"),
     ("stage1_contact_weight", "stage1_contact_weight", (1,), "contact_weight", "always"),
     ("stage2_contact_weight", "stage2_contact_weight", (2,), "contact_weight", "always"),
+    ("stage1_directional_weight", "stage1_directional_weight", (1,), "directional_weight", "clip"),
 )
 #: Job fields that fall back on another when None (a stage's views on ``views``).
 _FALLBACK = {"stage1_views": "views", "stage2_views": "views"}
@@ -213,10 +221,12 @@ _APPLIES = {
     "diffusion": lambda st: st.uses_diffusion,
     "regularizer": lambda st: st.regularizer != "none",
     "jacobian": lambda st: st.representation == "jacobian",
+    "clip": lambda st: st.guidance == "clip",
 }
 _REFUSED = {
     "regularizer": "--regularizer-weight: preset {preset!r} has no Jacobian regulariser",
     "jacobian": "--rotation-weight: preset {preset!r} optimises no Jacobians in Stage II",
+    "clip": "--stage1-directional-weight: preset {preset!r} has no CLIP loss in Stage I",
 }
 
 
@@ -247,9 +257,9 @@ def resolve_config(job: Job, recommended: dict[str, Any]) -> tuple[RunConfig, di
     for n in (1, 2):
         st = getattr(base, f"stage{n}")
         if st is None:
-            for what in ("steps", "views"):
-                if getattr(job, f"stage{n}_{what}") is not None:
-                    raise JobError(f"--stage{n}-{what}: preset {job.preset!r} has no {STAGE_NAMES[n]}")
+            for what in ("steps", "views", "directional_weight"):
+                if getattr(job, f"stage{n}_{what}", None) is not None:
+                    raise JobError(f"--stage{n}-{what.replace('_', '-')}: preset {job.preset!r} has no {STAGE_NAMES[n]}")
             continue
         changes = {}
         for attr, key, which, field, applies in RECOMMENDED_SETTINGS:
@@ -279,6 +289,14 @@ def resolve_config(job: Job, recommended: dict[str, Any]) -> tuple[RunConfig, di
     run = {"negative_prompt": job.negative_prompt if job.negative_prompt is not None
            else (DEFAULT_NEGATIVE_PROMPT if job.mesh is None else base.negative_prompt)}
     origin["negative_prompt"] = "flag" if job.negative_prompt is not None else ("default job" if job.mesh is None else "preset")
+    directional = stages.get(1) is not None and stages[1].directional_weight > 0
+    if job.base_prompt is not None:
+        run["base_prompt"], origin["base_prompt"] = job.base_prompt, "flag"
+    elif directional and job.mesh is None:
+        run["base_prompt"], origin["base_prompt"] = DEFAULT_NEGATIVE_PROMPT, "default job"
+    if directional and not run.get("base_prompt", base.base_prompt).strip():
+        raise JobError("--stage1-directional-weight: give --base-prompt TEXT, what the source mesh is (e.g. 'a horse'), "
+                       "the start of the term's text direction")
     for attr, key, field in RECOMMENDED_RUN_SETTINGS:
         if getattr(job, attr) is not None:
             origin[field], run[field] = "flag", getattr(job, attr)
@@ -333,6 +351,7 @@ def check_job(job: Job) -> None:
               ("stage2_anisotropy_weight", "--stage2-anisotropy-weight", non_negative, "a non-negative number"),
               ("stage1_contact_weight", "--stage1-contact-weight", non_negative, "a non-negative number"),
               ("stage2_contact_weight", "--stage2-contact-weight", non_negative, "a non-negative number"),
+              ("stage1_directional_weight", "--stage1-directional-weight", non_negative, "a non-negative number"),
               ("sharing_bias", "--sharing-bias", lambda x: True, "a finite number"),
               ("sharing_locality", "--sharing-locality", positive, "a positive number"),
               ("reference_scale", "--reference-scale", non_negative, "a non-negative number"))
@@ -344,6 +363,11 @@ def check_job(job: Job) -> None:
         raise JobError(f"--negative-weight {job.negative_weight}: give a number in [0, 1]")
     if job.negative_prompt is not None and not isinstance(job.negative_prompt, str):
         raise JobError(f"--negative-prompt {job.negative_prompt!r}: give a text")
+    if job.base_prompt is not None and not isinstance(job.base_prompt, str):
+        raise JobError(f"--base-prompt {job.base_prompt!r}: give a text")
+    if job.stage1_directional_weight and job.mesh is not None and not (job.base_prompt or "").strip():
+        raise JobError("--stage1-directional-weight: give --base-prompt TEXT, what the source mesh is (e.g. 'a horse'), "
+                       "the start of the term's text direction")
     if job.dtype not in DTYPES:
         raise JobError(f"--dtype {job.dtype!r}: choose one of {', '.join(DTYPES)}")
     if job.reference_ratio is not None and not 0.0 <= job.reference_ratio <= 1.0:
@@ -602,9 +626,9 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
     prompts = list(job.prompts)
     mode, previous = inspect_out(out, overwrite=overwrite, resume=resume)
     base = preset(job.preset)
-    for what in ("steps", "views"):
+    for what in ("steps", "views", "directional_weight"):
         if base.stage1 is None and getattr(job, f"stage1_{what}") is not None:
-            raise JobError(f"--stage1-{what}: preset {job.preset!r} has no Stage I")
+            raise JobError(f"--stage1-{what.replace('_', '-')}: preset {job.preset!r} has no Stage I")
     need_diffusion, need_clip = needs(base)
     bundle_root = tiny_priors.bundle_root
     tiny_used = (need_diffusion and bundle_root(job.model) is not None) or (
@@ -631,6 +655,11 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
             tiny_priors.check_prompt(config.negative_prompt)
         except ValueError as err:
             raise JobError(f"--negative-prompt: {err}") from None
+    if config.base_prompt and config.stage1 is not None and config.stage1.directional_weight > 0 and tiny_used:
+        try:
+            tiny_priors.check_prompt(config.base_prompt)
+        except ValueError as err:
+            raise JobError(f"--base-prompt: {err}") from None
     check_prompt_lengths(prompts, models.priors, config=config, score_clip=models.score_clip, concepts=concepts)
     try:
         emb = embed_prompts(models.priors, prompts, config=config, concepts=concepts)
