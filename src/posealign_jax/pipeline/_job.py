@@ -223,6 +223,8 @@ _APPLIES = {
     "jacobian": lambda st: st.representation == "jacobian",
     "clip": lambda st: st.guidance == "clip",
 }
+_NO_BASE_PROMPT = ("--stage1-directional-weight: give --base-prompt TEXT, what the source mesh is (e.g. 'a horse'), the "
+                   "start of the term's text direction")
 _REFUSED = {
     "regularizer": "--regularizer-weight: preset {preset!r} has no Jacobian regulariser",
     "jacobian": "--rotation-weight: preset {preset!r} optimises no Jacobians in Stage II",
@@ -295,8 +297,7 @@ def resolve_config(job: Job, recommended: dict[str, Any]) -> tuple[RunConfig, di
     elif directional and job.mesh is None:
         run["base_prompt"], origin["base_prompt"] = DEFAULT_NEGATIVE_PROMPT, "default job"
     if directional and not run.get("base_prompt", base.base_prompt).strip():
-        raise JobError("--stage1-directional-weight: give --base-prompt TEXT, what the source mesh is (e.g. 'a horse'), "
-                       "the start of the term's text direction")
+        raise JobError(_NO_BASE_PROMPT)
     for attr, key, field in RECOMMENDED_RUN_SETTINGS:
         if getattr(job, attr) is not None:
             origin[field], run[field] = "flag", getattr(job, attr)
@@ -366,8 +367,7 @@ def check_job(job: Job) -> None:
     if job.base_prompt is not None and not isinstance(job.base_prompt, str):
         raise JobError(f"--base-prompt {job.base_prompt!r}: give a text")
     if job.stage1_directional_weight and job.mesh is not None and not (job.base_prompt or "").strip():
-        raise JobError("--stage1-directional-weight: give --base-prompt TEXT, what the source mesh is (e.g. 'a horse'), "
-                       "the start of the term's text direction")
+        raise JobError(_NO_BASE_PROMPT)
     if job.dtype not in DTYPES:
         raise JobError(f"--dtype {job.dtype!r}: choose one of {', '.join(DTYPES)}")
     if job.reference_ratio is not None and not 0.0 <= job.reference_ratio <= 1.0:
