@@ -147,7 +147,8 @@ def draw_pair(r: np.random.Generator, data: dict, *, with_index: bool = False, w
 
 def _pair_weights(items: list[str], p: argparse.ArgumentParser) -> dict:
     """``["species:pose=w", ...]`` as {(species, pose): w}; every pair must be a training pair (those ``render_set``
-    renders) and w finite, > 0. Checked before the renders are made."""
+    renders) and w finite, >= 0. w = 0 drops the pair from the data (``_drop_pairs``): it is then neither a target nor
+    a reference. Each species keeps at least one pair. Checked before the renders are made."""
     pairs = {(sp, pose) for sp in world.SPECIES for pose in world.PRIOR_TRAIN.poses_of(sp)}
     out = {}
     for item in items:
@@ -160,10 +161,18 @@ def _pair_weights(items: list[str], p: argparse.ArgumentParser) -> dict:
         if (sp, pose) not in pairs:
             p.error(f"--pair-weights {item!r}: ({sp}, {pose}) is not a training pair; they are "
                     + ", ".join(f"{s}:{q}" for s, q in sorted(pairs)))
-        if not (weight > 0 and np.isfinite(weight)):
-            p.error(f"--pair-weights {item!r}: the weight must be a positive finite number")
+        if not (weight >= 0 and np.isfinite(weight)):
+            p.error(f"--pair-weights {item!r}: the weight must be a finite number >= 0")
         out[(sp, pose)] = weight
+    for sp in world.SPECIES:
+        if all(out.get((sp, q), 1.0) == 0 for q in world.PRIOR_TRAIN.poses_of(sp)):
+            p.error(f"--pair-weights: every pose of {sp} has weight 0; keep at least one")
     return out
+
+
+def _drop_pairs(data: dict, weights: dict) -> dict:
+    """``data`` without the (species, pose) pairs of weight 0."""
+    return {k: v for k, v in data.items() if weights.get(k, 1.0) > 0}
 
 
 def _save(path: Path, tree) -> None:
@@ -232,7 +241,8 @@ def main(argv=None) -> int:
                    help="sharing rows: 'none', a log-bias B, or 'dual:B:S' (log-bias B with a reference guidance scale S)")
     p.add_argument("--pair-weights", nargs="+", default=[], metavar="SPECIES:POSE=W",
                    help="weight of a (species, training pose) in the draw of a batch's targets (1 where not named), e.g. "
-                        "dachshund:sitting=3: the prior then sees that species in that pose W times as often")
+                        "dachshund:sitting=3: the prior then sees that species in that pose W times as often; W = 0 "
+                        "drops the pair (neither a target nor a reference)")
     p.add_argument("--checkpoint-every", type=int, default=50)
     p.add_argument("--eval-n", type=int, default=16)
     p.add_argument("--eval-cfg", type=float, default=7.5, help="CFG scale of the sharing-while-sampling rows")
@@ -278,7 +288,7 @@ def main(argv=None) -> int:
     elif a.positions:
         unet = with_attention_positions(unet)
     res = int(evaluator.config.resolution)
-    data = _data(a, res)
+    data = _drop_pairs(_data(a, res), pair_weights)
     caps = {sp: list(world.captions_for(sp)) for sp in world.SPECIES}
     ids, mask = t5.tokenize([c for sp in world.SPECIES for c in caps[sp]] + [""])
     states = np.asarray(t5.encode(ids, mask))
