@@ -10,7 +10,8 @@ from the reference and the species from the text, which is what PoseAlign asks o
 
 The renders are made once (``OUT/data.npz``); the state (parameters, Adam, an EMA of the parameters, the step) is
 written to ``OUT/checkpoint.msgpack`` every ``--checkpoint-every`` steps and at the end, and ``--resume`` continues
-from it. At the end the EMA weights are written as a bundle folder (``OUT/bundle``: the base bundle with this
+from it; the training flags are recorded in ``OUT/args.json`` and a ``--resume`` with other ones is refused.
+``--keep-every K`` also keeps every K-th step's EMA (``OUT/ema_stepN.msgpack``, for ``--snapshot DIR --step N``). At the end the EMA weights are written as a bundle folder (``OUT/bundle``: the base bundle with this
 U-Net) and, unless ``--eval-n 0``, the sharing-while-sampling rows of ``sharing_sampling.py`` are written to
 ``OUT/sharing.json``.
 
@@ -200,6 +201,27 @@ def _data(a, res, *, held_out: bool = False):
     return data
 
 
+# Flags that change what a run trains; a --resume must repeat them (OUT/args.json records them at the start).
+_NOT_TRAINING = {"steps", "resume", "checkpoint_every", "keep_every", "eval_n", "eval_species", "eval_bias", "eval_cfg",
+                 "eval_only", "eval_paired", "held_out", "snapshot", "step", "out"}
+
+
+def _check_flags(a, p: argparse.ArgumentParser) -> None:
+    """Make OUT and record the training flags in OUT/args.json; on --resume of a checkpoint, refuse (exit 2) flags
+    that differ from the recorded ones. A run from before args.json existed is resumed unchecked and recorded."""
+    flags = {k: (str(v) if isinstance(v, Path) else v) for k, v in sorted(vars(a).items()) if k not in _NOT_TRAINING}
+    path = a.out / "args.json"
+    if a.resume and (a.out / "checkpoint.msgpack").exists() and path.exists():
+        old = json.loads(path.read_text())
+        diff = [k for k in sorted(set(old) | set(flags)) if old.get(k) != flags.get(k)]
+        if diff:
+            p.error(f"--resume of {a.out} with other flags than its run's (OUT/args.json): "
+                    + "; ".join(f"--{k.replace('_', '-')} {flags.get(k)!r}, the run's {old.get(k)!r}" for k in diff))
+        return
+    a.out.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(flags, indent=1) + "\n")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--steps", type=int, default=1000, help="total steps (a resumed run continues to this count)")
@@ -244,6 +266,8 @@ def main(argv=None) -> int:
                         "dachshund:sitting=3: the prior then sees that species in that pose W times as often; W = 0 "
                         "drops the pair (neither a target nor a reference)")
     p.add_argument("--checkpoint-every", type=int, default=50)
+    p.add_argument("--keep-every", type=int, default=0, metavar="K",
+                   help="also keep the EMA weights of every K-th step as OUT/ema_stepN.msgpack (0: none), for --snapshot --step N")
     p.add_argument("--eval-n", type=int, default=16)
     p.add_argument("--eval-cfg", type=float, default=7.5, help="CFG scale of the sharing-while-sampling rows")
     p.add_argument("--resume", action="store_true")
@@ -259,24 +283,37 @@ def main(argv=None) -> int:
     p.add_argument("--snapshot", type=Path, default=None, metavar="DIR",
                    help="only write a bundle folder DIR (new) with the EMA weights of the run's latest checkpoint, for "
                         "python -m posealign_jax.run --model DIR, while the run goes on in another process")
+    p.add_argument("--step", type=int, default=None, metavar="N",
+                   help="with --snapshot: the EMA weights kept at step N (--keep-every) instead of the latest checkpoint's")
     p.add_argument("--out", type=Path, required=True)
     a = p.parse_args(argv)
+    if a.step is not None and a.snapshot is None:
+        p.error("--step goes with --snapshot")
+    if a.keep_every < 0:
+        p.error("--keep-every must be >= 0")
     pair_weights = _pair_weights(a.pair_weights, p)
     if a.out.exists() and not (a.resume or a.eval_only or a.eval_paired or a.snapshot):
         p.error(f"{a.out} exists (pass --resume to continue it)")
     if a.snapshot is not None:
         if a.snapshot.exists():
             p.error(f"{a.snapshot} exists")
-        if not (a.out / "checkpoint.msgpack").exists():
-            p.error(f"{a.out / 'checkpoint.msgpack'} does not exist: --snapshot needs a run's checkpoint")
-        raw = serialization.msgpack_restore((a.out / "checkpoint.msgpack").read_bytes())
-        params = a.out / f"ema_step{int(raw['step'])}.msgpack"
-        params.write_bytes(serialization.msgpack_serialize(raw["ema"]))
+        if a.step is not None:
+            params, step = a.out / f"ema_step{a.step}.msgpack", a.step
+            if not params.exists():
+                kept = sorted(int(q.stem.removeprefix("ema_step")) for q in a.out.glob("ema_step*.msgpack"))
+                p.error(f"{params} does not exist; the steps kept in {a.out} are: {', '.join(map(str, kept)) or 'none'}")
+        else:
+            if not (a.out / "checkpoint.msgpack").exists():
+                p.error(f"{a.out / 'checkpoint.msgpack'} does not exist: --snapshot needs a run's checkpoint")
+            raw = serialization.msgpack_restore((a.out / "checkpoint.msgpack").read_bytes())
+            step = int(raw["step"])
+            params = a.out / f"ema_step{step}.msgpack"
+            params.write_bytes(serialization.msgpack_serialize(raw["ema"]))
         return probe_bundle.main(["--params", str(params), "--out", str(a.snapshot),
-                                  "--note", f"train_sharing.py --snapshot of {a.out} at step {int(raw['step'])} (EMA)"])
+                                  "--note", f"train_sharing.py --snapshot of {a.out} at step {step} (EMA)"])
     if a.eval_only or a.eval_paired:
         return eval_checkpoint(a)
-    a.out.mkdir(parents=True, exist_ok=True)
+    _check_flags(a, p)
     tiny = ppriors.load("tiny")
     unet, schedule, t5, evaluator = tiny.unet, tiny.schedule, tiny.text_encoder, tiny.evaluator
     if a.scratch:
@@ -379,6 +416,8 @@ def main(argv=None) -> int:
                   f"all t {mean(1, True):.4f} / {mean(1, False):.4f}, t >= T/2 {mean(3, True):.4f} / {mean(3, False):.4f} "
                   f"(x0-MSE at T/2 <= t < 0.9 T {mean(4, True):.4f} / {mean(4, False):.4f}) "
                   f"({(time.perf_counter() - t0) / (done - start):.2f} s/step)", flush=True)
+        if a.keep_every and done % a.keep_every == 0:
+            _save(a.out / f"ema_step{done}.msgpack", state["ema"])
         if done % a.checkpoint_every == 0 or done == a.steps:
             _save(ckpt, state)
             hist_path.write_text(json.dumps(hist))
