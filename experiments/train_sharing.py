@@ -11,8 +11,9 @@ from the reference and the species from the text, which is what PoseAlign asks o
 The renders are made once (``OUT/data.npz``); the state (parameters, Adam, an EMA of the parameters, the step) is
 written to ``OUT/checkpoint.msgpack`` every ``--checkpoint-every`` steps and at the end, and ``--resume`` continues
 from it; the training flags are recorded in ``OUT/args.json`` and a ``--resume`` with other ones is refused.
-``--keep-every K`` also keeps every K-th step's EMA (``OUT/ema_stepN.msgpack``, for ``--snapshot DIR --step N``). At the end the EMA weights are written as a bundle folder (``OUT/bundle``: the base bundle with this
-U-Net) and, unless ``--eval-n 0``, the sharing-while-sampling rows of ``sharing_sampling.py`` are written to
+``--keep-every K`` also keeps every K-th step's EMA (``OUT/ema_stepN.msgpack``, for ``--snapshot DIR --step N``).
+At the end the EMA weights are written as a bundle folder (``OUT/bundle``: the base bundle with this U-Net)
+and, unless ``--eval-n 0``, the sharing-while-sampling rows of ``sharing_sampling.py`` are written to
 ``OUT/sharing.json``.
 
     taskset -c 1 .venv/bin/python experiments/train_sharing.py --steps 1000 --out experiments/_work/share1
