@@ -124,8 +124,18 @@ def test_error_unsupported_type(tmp_path):
 
 
 def test_error_no_faces(tmp_path):
-    with pytest.raises(MeshError, match="has no faces"):
+    with pytest.raises(MeshError, match=r"has no faces \(3 vertices only"):
         load_mesh(write(tmp_path, "p.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n"))
+
+
+def test_error_a_file_that_is_not_a_mesh_of_its_extension(tmp_path):
+    with pytest.raises(MeshError, match=r"no vertex .* or face .* lines: is it an OBJ file\?"):
+        load_mesh(write(tmp_path, "g.obj", "this is not a mesh\n"))
+    bad = tmp_path / "g.stl"
+    bad.write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(MeshError, match="g.stl") as err:
+        load_mesh(bad)
+    assert "point cloud" not in str(err.value)
 
 
 def test_error_non_finite_coordinates(tmp_path):

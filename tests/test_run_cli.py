@@ -522,6 +522,10 @@ def _bad_cases(files, tmp_path):
         "tiny priors absent": (["--mesh", mesh], "have not been trained/shipped yet"),
         "too many devices": (["--mesh", mesh, "--model", bundle, "--devices", "64"], "device"),
         "zero views": (["--mesh", mesh, "--model", bundle, "--views", "0"], "--views"),
+        "seed out of range": (["--mesh", mesh, "--model", bundle, "--seed", str(2**63)], "--seed: 9223372036854775808 is out of range"),
+        "resolution off the U-Net's grid": (["--mesh", mesh, "--model", bundle, "--resolution", str(RES + 1)],
+                                            f"--resolution {RES + 1}: Stage II's U-Net takes images whose size is a multiple of"),
+        "resolution too large": (["--mesh", mesh, "--model", bundle, "--resolution", "100000"], "at most 8192 pixels"),
         "zero Stage II views": (["--mesh", mesh, "--model", bundle, "--stage2-views", "0"], "--stage2-views 0: give a positive integer"),
         "Stage I views without a Stage I": (["--mesh", mesh, "--model", bundle, "--preset", "meshup", "--stage1-views", "2"],
                                             "--stage1-views: preset 'meshup' has no Stage I"),
@@ -561,6 +565,7 @@ def _bad_cases(files, tmp_path):
 
 @pytest.mark.parametrize("case", ["missing mesh", "unreadable mesh", "empty prompt", "unknown species", "weights folder without weights",
                                   "corrupted bundle", "bad CLIP folder", "tiny priors absent", "too many devices", "zero views",
+                                  "seed out of range", "resolution off the U-Net's grid", "resolution too large",
                                   "zero Stage II views", "Stage I views without a Stage I",
                                   "preset without Stage I", "unknown preset", "reversed t range", "reference ratio above 1",
                                   "zero learning rate", "negative Stage I learning rate", "negative regulariser weight",

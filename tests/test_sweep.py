@@ -258,6 +258,7 @@ def _bad_grids(root: Path, tmp: Path) -> dict[str, tuple[list, str]]:
         "empty axis": ("empty_axis", None, "prompts is empty", dict(prompts=[])),
         "axis not a list": ("not_a_list", None, "seeds must be a list", dict(seeds=0)),
         "wrong type in an axis": ("wrong_type", None, "seeds[0] must be an integer, got str '0'", dict(seeds=["0"])),
+        "seed out of range": ("huge_seed", None, "seeds[1] = 99999999999999999999 is out of range", dict(seeds=[0, 99999999999999999999])),
         "bool as a number": ("bool_scale", None, "guidance_scales[0] must be a number", dict(guidance_scales=[True])),
         "repeated value": ("repeated", None, "0 is given twice", dict(seeds=[0, 0])),
         "unknown preset": ("unknown_preset", None, "unknown preset 'nope'", dict(presets=["posealign", "nope"])),
@@ -292,7 +293,7 @@ def _bad_grids(root: Path, tmp: Path) -> dict[str, tuple[list, str]]:
 
 
 BAD = ["missing grid file", "bad TOML", "unknown key", "missing axis", "empty axis", "axis not a list", "wrong type in an axis",
-       "bool as a number", "repeated value", "unknown preset", "missing mesh", "unreadable mesh", "unknown mesh key",
+       "seed out of range", "bool as a number", "repeated value", "unknown preset", "missing mesh", "unreadable mesh", "unknown mesh key",
        "two meshes of one name", "unknown setting", "an axis as a setting", "devices as a setting", "wrong setting type",
        "bad setting value", "a setting no preset uses", "guidance scale twice", "non-positive guidance scale",
        "a prompt outside the tiny world", "bad shard", "too many devices", "no grid", "collect of a folder that is no sweep"]

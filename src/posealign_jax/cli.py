@@ -9,7 +9,8 @@ Public names:
 - Output: ``write_json``, ``jsonable`` (strict JSON, written atomically); ``print_warnings`` (chosen warnings as
   one ``PROG: warning:`` line).
 - Generated command lines: ``config_parser``, ``parse_config`` (one ``--field`` per dataclass field).
-- Shared flag values: ``concept_arg`` (``--concept NAME=FILE``).
+- Shared flag values: ``concept_arg`` (``--concept NAME=FILE``), ``seed_arg`` and ``SEEDS`` (the seeds a PRNG key
+  takes: 64-bit signed integers).
 """
 
 from __future__ import annotations
@@ -26,11 +27,14 @@ from typing import Any
 
 from ._io import jsonable, write_json
 
-__all__ = ["INTERRUPTED", "USAGE_ERROR", "Parser", "UsageError", "concept_arg", "config_parser", "jsonable", "parse_config",
-           "print_warnings", "run_main", "write_json"]
+__all__ = ["INTERRUPTED", "SEEDS", "USAGE_ERROR", "Parser", "UsageError", "concept_arg", "config_parser", "jsonable", "parse_config",
+           "print_warnings", "run_main", "seed_arg", "write_json"]
 
 #: exit status of a CLI after bad input (one line on stderr), and after Ctrl-C (128 + SIGINT).
 USAGE_ERROR, INTERRUPTED = 2, 130
+
+#: the seeds ``jax.random.PRNGKey`` takes (it stores a seed as a signed 64-bit integer).
+SEEDS = range(-(2**63), 2**63)
 
 
 class UsageError(Exception):
@@ -88,6 +92,17 @@ def concept_arg(text: str) -> tuple[str, str]:
     if not eq or not name.strip() or not path.strip():
         raise argparse.ArgumentTypeError(f"{text!r}: give NAME=FILE, e.g. elephant-ref=elephant.safetensors")
     return name.strip(), path.strip()
+
+
+def seed_arg(text: str) -> int:
+    """``--seed N``: an integer in :data:`SEEDS`; argparse's error for anything else."""
+    try:
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if seed not in SEEDS:
+        raise argparse.ArgumentTypeError(f"{text} is out of range: a seed is a 64-bit signed integer (|seed| < 2**63)")
+    return seed
 
 
 # --- command lines generated from a frozen config dataclass (experiments/*.py) -----------------------------------------

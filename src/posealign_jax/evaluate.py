@@ -77,7 +77,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--concept", dest="concepts", action="append", type=cli.concept_arg, default=[], metavar="NAME=FILE",
                    help="the concept file (python -m posealign_jax.invert) of <NAME> in a prompt, whose CLIP score is against "
                    "its references' image embedding; repeatable (default: with --run, the run's)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the evaluator's cameras (default 0)")
+    p.add_argument("--seed", type=cli.seed_arg, default=0, help="seed of the evaluator's cameras (default 0)")
     p.add_argument("--json", type=Path, default=None, metavar="PATH", help="also write the results as JSON to this file (default: none)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --json file")
     return p

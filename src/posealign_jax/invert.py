@@ -19,6 +19,7 @@ folder, an existing ``--out`` without ``--overwrite``); 130 after Ctrl-C.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 from pathlib import Path
@@ -61,7 +62,7 @@ def _parser() -> argparse.ArgumentParser:
     add("--template", dest="templates", action="append", default=[], metavar="TEXT",
         help="a prompt template, {} marking the placeholder (the run's suffix ', a 3d rendering' is appended); "
         "repeatable (default: " + ", ".join(repr(t) for t in _DEFAULTS.templates) + ")")
-    add("--seed", type=int, default=0, help="PRNG seed of the batches, timesteps and noise (default: 0)")
+    add("--seed", type=cli.seed_arg, default=0, help="PRNG seed of the batches, timesteps and noise (default: 0)")
     add("--overwrite", action="store_true", help="replace --out if it exists")
     add("--quiet", action="store_true", help="no progress bar")
     return p
@@ -91,16 +92,21 @@ def _invert(args, command: list[str]) -> int:
     from .pipeline import load_models
 
     check_name(args.name)
+    for flag, value, least in (("--steps", args.steps, 0), ("--batch-size", args.batch_size, 1), ("--vectors", args.vectors, 1)):
+        if value < least:
+            raise cli.UsageError(f"{flag} {value}: give an integer of at least {least}")
+    if not math.isfinite(args.lr) or args.lr <= 0:
+        raise cli.UsageError(f"--lr {args.lr}: give a positive number")
     try:
         config = InversionConfig(steps=args.steps, learning_rate=args.lr, batch_size=args.batch_size,
                                  init_word=args.init_word, num_vectors=args.vectors,
                                  templates=tuple(args.templates) or _DEFAULTS.templates)
     except ValueError as err:
         raise cli.UsageError(str(err).removeprefix("InversionConfig: ")) from None
-    if args.out.exists() and not args.overwrite:
-        raise cli.UsageError(f"--out {args.out} already exists: choose another file or pass --overwrite")
     if args.out.is_dir():
         raise cli.UsageError(f"--out {args.out} is a folder: give a file name")
+    if args.out.exists() and not args.overwrite:
+        raise cli.UsageError(f"--out {args.out} already exists: choose another file or pass --overwrite")
     if not args.out.parent.exists() and args.out.parent != Path(""):
         raise cli.UsageError(f"--out {args.out}: the folder {args.out.parent} does not exist")
     # the images first: a bad one is reported before any model loads

@@ -130,7 +130,7 @@ def _parser() -> argparse.ArgumentParser:
             help=f"weight of Stage {'I' * n}'s contact regulariser: vertices at least two mean edge lengths apart in the "
             "source pay relu(1 - d/e)^2 for coming within one edge length e of each other, so that a limb cannot be "
             f"folded into the body (default: {_PAPER} 0 = off)")
-    add("--seed", type=int, default=0, help="run seed: prompt i of stage n uses fold_in(fold_in(PRNGKey(seed), n), i) (default: 0)")
+    add("--seed", type=cli.seed_arg, default=0, help="run seed: prompt i of stage n uses fold_in(fold_in(PRNGKey(seed), n), i) (default: 0)")
     add("--region", type=Path, default=None, metavar="FILE",
         help="deform only this region of the mesh: a .npy of one weight in [0, 1] per vertex of the --mesh file, or a "
         "text file of 0-based vertex indices (whitespace or comma separated), in the file's own vertex order (as "

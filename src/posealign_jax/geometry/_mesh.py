@@ -160,6 +160,9 @@ def _read_file(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, n
     source, file_type, resolver = str(path), None, None
     if suffix == ".obj":
         file_positions, triangles, canonical = _check_obj(path, _decode(path.read_bytes()))
+        if len(triangles) == 0:
+            raise MeshError(path, f"has no faces ({len(file_positions)} vertices only: a point cloud cannot be deformed)"
+                            if len(file_positions) else "has no vertex ('v x y z') or face ('f i j k') lines: is it an OBJ file?")
         expected = (file_positions, triangles)
         source, file_type = io.BytesIO(canonical.encode("utf-8")), "obj"
         resolver = trimesh.resolvers.FilePathResolver(str(path))  # mtllib and textures beside the file
@@ -737,6 +740,8 @@ def _clean(
     raw_F = np.asarray(raw_F)
     if raw_V.ndim != 2 or raw_V.shape[1] != 3:
         raise MeshError(where, f"vertices must have shape (V, 3), got {raw_V.shape}")
+    if raw_F.size == 0 and raw_V.shape[0] == 0:
+        raise MeshError(where, "has no vertices and no faces that could be read: is it a mesh in the format its extension names?")
     if raw_F.size == 0:
         raise MeshError(where, f"has no faces ({raw_V.shape[0]} vertices only: a point cloud cannot be deformed)")
     if raw_F.ndim != 2 or raw_F.shape[1] != 3:

@@ -88,6 +88,8 @@ def load_reference_images(paths: Sequence[str | os.PathLike], *, resolution: int
     out = []
     for p in paths:
         path = Path(p)
+        if path.is_dir():
+            raise ReferenceImageError(f"{path}: is a folder, not an image file")
         if not path.is_file():
             raise ReferenceImageError(f"{path}: no such image file")
         if path.stat().st_size == 0:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from ..cli import SEEDS
 from ..models import Sharing
 from ..render import CameraConfig, RasterSettings
 
@@ -189,8 +190,8 @@ class RunConfig:
             raise ValueError(f"RunConfig.stage1 must be a Stage1Config or None, got {type(self.stage1).__name__}")
         if not isinstance(self.stage2, StageConfig):
             raise ValueError(f"RunConfig.stage2 must be a Stage2Config, got {type(self.stage2).__name__}")
-        if not isinstance(self.seed, int):
-            raise ValueError(f"RunConfig.seed must be an integer, got {self.seed!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed not in SEEDS:
+            raise ValueError(f"RunConfig.seed must be a 64-bit signed integer, got {self.seed!r}")
         if not isinstance(self.negative_prompt, str):
             raise ValueError(f"RunConfig.negative_prompt must be a string, got {self.negative_prompt!r}")
         w = self.negative_weight

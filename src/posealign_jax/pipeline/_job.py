@@ -46,6 +46,7 @@ import numpy as np
 
 from .. import metrics as _metrics
 from .. import priors as tiny_priors
+from ..cli import SEEDS
 from .._io import jsonable, write_json
 from ._config import PRESETS, RunConfig, preset
 from ._folder import CHECKPOINTS, CONFIG, LOCK, REPORT, SOURCE, TOOL, claim_out, inspect_out, prompt_slugs
@@ -58,6 +59,10 @@ FORMAT = 1
 DEFAULT_PROMPTS = ("a giraffe", "an elephant", "a dachshund")
 #: The default job's negative prompt: the embedded source's species (``Job.negative_prompt`` None with no ``mesh``).
 DEFAULT_NEGATIVE_PROMPT = "a " + DEFAULT_SPECIES
+
+#: the largest --resolution a job takes (renders larger than this overflow XLA's 32-bit sizes long before memory runs out)
+MAX_RESOLUTION = 8192
+
 STAGE_NAMES = {1: "Stage I", 2: "Stage II"}
 DTYPES = ("float32", "float16", "bfloat16")
 
@@ -336,6 +341,10 @@ def check_job(job: Job) -> None:
         v = getattr(job, name)
         if v is not None and v < 1:
             raise JobError(f"--{name.replace('_', '-')} {v}: give a positive integer")
+    if job.resolution is not None and job.resolution > MAX_RESOLUTION:
+        raise JobError(f"--resolution {job.resolution}: at most {MAX_RESOLUTION} pixels a side")
+    if job.seed not in SEEDS:
+        raise JobError(f"--seed {job.seed}: a seed is a 64-bit signed integer (|seed| < 2**63)")
     if job.checkpoint_every < 0 or job.score_views < 0 or job.evaluator_views < 0:
         raise JobError("--checkpoint-every, --score-views and --evaluator-views must be non-negative")
     if job.picture_size < 16 or job.turntable_frames < 1:
@@ -558,6 +567,21 @@ def _clear(out: Path) -> None:
             item.unlink()
 
 
+def _check_resolution(config: RunConfig, priors) -> None:
+    """JobError when an SDS stage renders at a size the U-Net cannot take (a multiple of its downsampling factor)."""
+    from ._stage import _resolution as stage_resolution
+
+    for i, st in ((1, config.stage1), (2, config.stage2)):
+        if st is None or st.steps == 0 or not st.uses_diffusion:
+            continue
+        res, f = stage_resolution(st, priors), int(priors.unet.config.downsampling_factor)
+        if res % f:
+            flag = "--resolution" if st.resolution is not None else "the bundle's resolution"
+            near = sorted({max(f, res // f * f), res // f * f + f})
+            raise JobError(f"{flag} {res}: {STAGE_NAMES[i]}'s U-Net takes images whose size is a multiple of {f}, e.g. "
+                           + " or ".join(map(str, near)))
+
+
 def _check_memory(config: RunConfig, priors, emb: PromptEmbeddings, n_faces: int, n_prompts: int, devices) -> None:
     """JobError when a stage's step cannot fit the memory (``_memory.py``: lower bounds, before any compile)."""
     from ._memory import available_memory, check_memory, stage_memory
@@ -667,6 +691,7 @@ def _run_job(job: Job, out: Path, *, resume: bool, overwrite: bool, progress: bo
         raise JobError(str(err)) from None
     # the prompts are embedded: the text encoder (T5-XXL: 9.5 GB in half precision) is not needed again
     models = dataclasses.replace(models, priors=dataclasses.replace(models.priors, text_encoder=None))
+    _check_resolution(config, models.priors)
     if not force:
         _check_memory(config, models.priors, emb, mesh.n_faces, len(prompts), devices)
         real_used = (need_diffusion and bundle_root(job.model) is None) or (

@@ -195,7 +195,7 @@ def plan_job(job, *, accelerator: str = "h100-sxm", dtype: str | None = None, lo
     Raises:
       JobError: an unknown accelerator or dtype, a missing or unreadable config file, a bad mesh or setting.
     """
-    from ._job import DTYPES, check_job, resolve_config
+    from ._job import DTYPES, _check_resolution, check_job, resolve_config
     from ._config import preset
 
     if accelerator not in ACCELERATORS:
@@ -224,10 +224,18 @@ def plan_job(job, *, accelerator: str = "h100-sxm", dtype: str | None = None, lo
     clip_width = None if priors.clip is None else int(priors.clip.config.projection_dim)
     emb = _embeddings(per_device, text_shape, clip_width, components=len(blend_table(job.prompts)[0][0]))
     resident = sizes.get("unet", 0) + sizes.get("clip", 0)  # T5 freed after embedding
+    _check_resolution(config, priors)
     stages = {}
     for n, st in ((1, config.stage1), (2, config.stage2)):
         if st is not None and st.steps > 0:
-            stages[f"stage{n}"] = _stage_plan(n, st, mesh, system, priors, emb, resident, log)
+            try:
+                stages[f"stage{n}"] = _stage_plan(n, st, mesh, system, priors, emb, resident, log)
+            except jax.errors.JaxRuntimeError as err:
+                if "RESOURCE_EXHAUSTED" not in str(err):
+                    raise
+                # the raster plan renders the step's views at full size on this machine: that alone did not fit
+                raise JobError(f"--plan: Stage {'I' * n}'s renders at {st.resolution or 'the default'} pixels a side do "
+                               "not fit this machine's memory even to plan them: lower --resolution or --views") from None
     usable = int(card.memory_gb * 1e9) - RUNTIME_RESERVE
     load_peak = sum(sizes.values())  # every model held at once while loading and embedding the prompts
     peak = max([load_peak] + [s["memory"]["peak"] for s in stages.values()])

@@ -68,6 +68,7 @@ from typing import Any
 
 import numpy as np
 
+from ..cli import SEEDS
 from .._io import jsonable, write_json
 from ._config import PRESETS, preset as preset_config
 from ._folder import CONFIG, LOCK, REPORT, TOOL, _read_marker, slugify
@@ -250,6 +251,9 @@ def make_grid(document: Mapping[str, Any], *, root: str | os.PathLike = ".", sou
             fail(f"meshes: two meshes are named {name!r}: give them distinct names, e.g. {{path = \"...\", name = \"...\"}}")
     prompts = tuple(_typed(p, str, f"prompts[{i}]", "a string", fail) for i, p in enumerate(axes["prompts"]))
     seeds = tuple(_typed(s, int, f"seeds[{i}]", "an integer", fail) for i, s in enumerate(axes["seeds"]))
+    for i, s in enumerate(seeds):
+        if s not in SEEDS:
+            fail(f"seeds[{i}] = {s} is out of range: a seed is a 64-bit signed integer (|seed| < 2**63)")
     presets = tuple(_typed(p, str, f"presets[{i}]", "a preset name", fail) for i, p in enumerate(axes["presets"]))
     for p in presets:
         if p not in PRESETS:
