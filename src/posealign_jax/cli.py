@@ -51,13 +51,17 @@ class Parser(argparse.ArgumentParser):
 @contextlib.contextmanager
 def print_warnings(prog: str, *categories: type[Warning]) -> Iterator[None]:
     """Inside the block, warnings of ``categories`` are printed at once as one ``PROG: warning: <first line>`` line
-    on stderr (every time they are raised); other warnings are shown as usual."""
+    on stderr (once per distinct line: a bundle loaded for two models warns once); other warnings are shown as usual."""
     with warnings.catch_warnings():
         shown = warnings.showwarning
+        printed: set[str] = set()
 
         def show(message, category, filename, lineno, file=None, line=None):
             if issubclass(category, categories):
-                print(f"{prog}: warning: {str(message).splitlines()[0]}", file=sys.stderr)
+                text = f"{prog}: warning: {(str(message).splitlines() or [''])[0]}"
+                if text not in printed:
+                    printed.add(text)
+                    print(text, file=sys.stderr)
             else:
                 shown(message, category, filename, lineno, file, line)
 
