@@ -267,6 +267,7 @@ def test_run_with_a_concept_in_one_vmap_with_word_prompts_records_the_concept_fi
 def test_bad_invert_input_is_one_line_and_exit_2(files, snapshots, tmp_path, capsys):  # noqa: F811
     (tmp_path / "text.png").write_text("not an image")
     (tmp_path / "empty.png").write_bytes(b"")
+    Image.new("RGBA", (8, 8), (0, 0, 0, 0)).save(tmp_path / "clear.png")  # transparent everywhere: white, nothing on it
     good = str(files["images"][0])
     base = ["--name", "x", "--model", str(files["bundle"]), "--steps", "1", "--quiet"]
     (tmp_path / "taken.safetensors").write_bytes(b"")
@@ -274,6 +275,7 @@ def test_bad_invert_input_is_one_line_and_exit_2(files, snapshots, tmp_path, cap
         "missing image": ([*base, "--image", str(tmp_path / "nope.png")], "no such image file"),
         "not an image": ([*base, "--image", str(tmp_path / "text.png")], "not an image"),
         "zero-size image": ([*base, "--image", str(tmp_path / "empty.png")], "empty"),
+        "blank image": ([*base, "--image", str(tmp_path / "clear.png")], "is blank"),
         "bad name": (["--image", good, "--name", "a b", "--model", str(files["bundle"])], "concept name"),
         "existing out": ([*base, "--image", good, "--out", str(tmp_path / "taken.safetensors")], "already exists"),
         "bad model": ([*base, "--image", good, "--model", str(tmp_path)], "--model"),

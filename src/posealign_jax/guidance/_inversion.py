@@ -79,7 +79,8 @@ def load_reference_images(paths: Sequence[str | os.PathLike], *, resolution: int
     ``resolution`` (Lanczos).
 
     Raises:
-      ReferenceImageError: no paths, or a file that is missing, empty, not an image, truncated or of zero size.
+      ReferenceImageError: no paths, or a file that is missing, empty, not an image, truncated, of zero size or
+        blank (white or transparent everywhere).
     """
     from PIL import Image, UnidentifiedImageError
 
@@ -109,7 +110,11 @@ def load_reference_images(paths: Sequence[str | os.PathLike], *, resolution: int
         side = max(rgba.size)
         canvas = Image.new("RGBA", (side, side), (255, 255, 255, 255))
         canvas.alpha_composite(rgba, ((side - rgba.width) // 2, (side - rgba.height) // 2))
-        rgb = canvas.convert("RGB").resize((resolution, resolution), Image.Resampling.LANCZOS)
+        flat = canvas.convert("RGB")
+        if all(lo == 255 for lo, _ in flat.getextrema()):
+            raise ReferenceImageError(f"{path}: the image is blank (every pixel white or transparent): give a picture "
+                                      "of the concept")
+        rgb = flat.resize((resolution, resolution), Image.Resampling.LANCZOS)
         out.append(np.asarray(rgb, np.float32) / 255.0)
     return np.stack(out)
 
