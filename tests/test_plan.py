@@ -77,6 +77,8 @@ def test_plan_refusals_are_one_line_and_come_before_any_compile(tmp_path, capsys
         ([*base, "--out", str(tmp_path / "x"), "--devices", "zero"], "--devices"),
         (["--model", "if-i-xl", "--out", str(tmp_path / "y")], "for --plan only"),
         (["--dtype", "float16", "--out", str(tmp_path / "y")], "the tiny priors run in float32"),
+        ([*base, "--out", str(tmp_path / "x"), "--model", "if-i-xl", "--resolution", "33"],
+         "--resolution 33: Stage II's U-Net takes images whose size is a multiple of 8, e.g. 32 or 40"),
     ]
     for argv, message in cases:
         assert main(argv) == 2, argv
@@ -85,6 +87,23 @@ def test_plan_refusals_are_one_line_and_come_before_any_compile(tmp_path, capsys
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
     assert main([*base, "--accelerator", "tpu-v9"]) == 2
     assert "invalid choice: 'tpu-v9'" in capsys.readouterr().err
+
+
+def test_a_plan_whose_renders_cannot_even_be_planned_here_is_one_line(tmp_path, capsys, monkeypatch):
+    """The raster plan renders the step's views at full size: XLA's out-of-memory there is a refusal, not a traceback."""
+    import jax
+
+    from posealign_jax.pipeline import _plan
+
+    def exhausted(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: Out of memory allocating 25769803776 bytes.")
+
+    monkeypatch.setattr(_plan, "_stage_plan", exhausted)
+    mesh = small_mesh(tmp_path / "pig.obj")
+    argv = ["--plan", "--model", "if-i-xl", "--mesh", str(mesh), "--resolution", "4096", "--out", str(tmp_path / "p"), "--quiet"]
+    assert main(argv) == 2
+    assert "do not fit this machine's memory even to plan them" in one_error_line(capsys.readouterr().err)
+    assert not (tmp_path / "p").exists()
 
 
 def test_the_roofline_and_the_cards_table():

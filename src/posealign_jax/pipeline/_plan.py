@@ -195,7 +195,7 @@ def plan_job(job, *, accelerator: str = "h100-sxm", dtype: str | None = None, lo
     Raises:
       JobError: an unknown accelerator or dtype, a missing or unreadable config file, a bad mesh or setting.
     """
-    from ._job import DTYPES, _check_resolution, check_job, resolve_config
+    from ._job import DTYPES, STAGE_NAMES, _check_resolution, check_job, resolve_config
     from ._config import preset
 
     if accelerator not in ACCELERATORS:
@@ -234,7 +234,7 @@ def plan_job(job, *, accelerator: str = "h100-sxm", dtype: str | None = None, lo
                 if "RESOURCE_EXHAUSTED" not in str(err):
                     raise
                 # the raster plan renders the step's views at full size on this machine: that alone did not fit
-                raise JobError(f"--plan: Stage {'I' * n}'s renders at {st.resolution or 'the default'} pixels a side do "
+                raise JobError(f"--plan: {STAGE_NAMES[n]}'s renders at {st.resolution or 'the default'} pixels a side do "
                                "not fit this machine's memory even to plan them: lower --resolution or --views") from None
     usable = int(card.memory_gb * 1e9) - RUNTIME_RESERVE
     load_peak = sum(sizes.values())  # every model held at once while loading and embedding the prompts
